@@ -1,0 +1,95 @@
+"""env.step throughput of CataractIncision-v1, as a ratio to a bare scene measured in the same run.
+
+    python benchmarks/env_step.py [--steps 30] [--rounds 5] [--obs-modes state rgb]
+
+The bare scene ("BareKeratomeScene-v0", defined here) is the same task with the same keratome, cameras,
+lighting and drape (the dark field around the eye) but no eye: what SAPIEN does on this machine for these
+cameras. A second baseline, "EmptyKeratomeScene-v0", drops the drape as well, so the frames are empty apart
+from the tool; it shows what filling the frame costs a software rasteriser whatever is drawn.
+
+Shared machines are noisy, so the environments are stepped in turns, round after round, and each figure is
+the median over rounds of the per-round ratio (all environments of a round ran within seconds of each other).
+Goals (issue 2): with rgb, low poly >= 0.8 and high poly >= 0.5 of the bare scene.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import mani_skill_cataract  # noqa: F401  (registers the task)
+from mani_skill.utils.registration import register_env
+from mani_skill_cataract.anatomy import Eye
+from mani_skill_cataract.envs.cataract_incision import CataractIncisionEnv
+
+
+@register_env("BareKeratomeScene-v0", max_episode_steps=200)
+class BareKeratomeScene(CataractIncisionEnv):
+    """The task's scene without the eye (the eye's geometry still feeds the proximity observation)."""
+
+    def _load_scene(self, options: dict):
+        self.eye = Eye([self.default_eye_params] * self.num_envs, device=self.device)
+        self.eye_parts = {}
+        self.drape = self._build_drape()
+
+
+@register_env("EmptyKeratomeScene-v0", max_episode_steps=200)
+class EmptyKeratomeScene(BareKeratomeScene):
+    """Only the keratome in front of the cameras."""
+
+    def _build_drape(self):
+        return None
+
+
+def time_steps(env, steps: int, rng: np.random.Generator) -> float:
+    actions = rng.uniform(-1, 1, (steps,) + env.action_space.shape).astype(np.float32)
+    start = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return steps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=30, help="env steps per environment per round")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--obs-modes", nargs="+", default=["state", "rgb"])
+    parser.add_argument("--control-mode", default="pd_ee_delta_pose")
+    args = parser.parse_args()
+
+    rng = np.random.default_rng(0)
+    variants = {
+        "empty (tool only)": dict(id="EmptyKeratomeScene-v0"),
+        "bare (no eye)": dict(id="BareKeratomeScene-v0"),
+        "low_poly": dict(id="CataractIncision-v1", stage="low_poly"),
+        "high_poly": dict(id="CataractIncision-v1", stage="high_poly"),
+    }
+    print(f"CataractIncision-v1 env.step, 1 env, CPU sim, control {args.control_mode}, {args.steps} steps x {args.rounds} rounds")
+    for obs_mode in args.obs_modes:
+        envs = {}
+        for name, spec in variants.items():
+            spec = dict(spec)
+            env = gym.make(spec.pop("id"), obs_mode=obs_mode, control_mode=args.control_mode, **spec)
+            env.reset(seed=0)
+            time_steps(env, 5, rng)  # warm-up: first renders compile shaders
+            envs[name] = env
+        sps = {name: [] for name in envs}
+        for _ in range(args.rounds):
+            for name, env in envs.items():
+                sps[name].append(time_steps(env, args.steps, rng))
+                env.reset()
+        bare = np.array(sps["bare (no eye)"])
+        print(f"\nobs_mode={obs_mode}")
+        print(f"  {'scene':20s} {'steps/s (median)':>17s} {'ratio to bare':>14s}")
+        for name, values in sps.items():
+            ratio = statistics.median((np.array(values) / bare).tolist())
+            print(f"  {name:20s} {statistics.median(values):17.1f} {ratio:14.2f}")
+        for env in envs.values():
+            env.close()
+
+
+if __name__ == "__main__":
+    main()

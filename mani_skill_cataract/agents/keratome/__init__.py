@@ -1,0 +1,20 @@
+"""The keratome tool agent. Importing this package registers the ``keratome`` agents with ManiSkill."""
+from mani_skill_cataract.agents.keratome.blade import BLADE_WIDTHS_MM, DEFAULT_BLADE_WIDTH_MM, BladeGeometry, Capsule
+from mani_skill_cataract.agents.keratome.controllers import install_replay_conversion_fix
+from mani_skill_cataract.agents.keratome.keratome import (
+    KERATOME_UIDS,
+    Keratome,
+    Keratome22,
+    Keratome24,
+    keratome_uid_for_width,
+)
+from mani_skill_cataract.agents.keratome.assets import (
+    JOINT_NAMES,
+    TCP_LINK_NAME,
+    WORKSPACE_HIGH_M,
+    WORKSPACE_LOW_M,
+    write_keratome_assets,
+)
+
+# Replay's pd_joint_pos -> pd_ee_delta_pose conversion would otherwise turn these controllers the wrong way.
+install_replay_conversion_fix()

@@ -1,0 +1,184 @@
+"""The keratome as a ManiSkill agent: a hand-held blade floating on a 6-joint chain, its TCP at the blade tip.
+
+Registered uids: ``keratome`` (2.75 mm blade), ``keratome_2.4mm``, ``keratome_2.2mm``; see
+``keratome_uid_for_width``. Control modes (controller key ``arm``, which ManiSkill's replay conversion expects):
+
+- ``pd_ee_delta_pose`` (default), 6 numbers in [-1, 1]: root(world)-frame translation of the tip, then a
+  rotation vector turning the tool about its tip in world axes; 1 = ``MAX_STEP_TRANSLATION_M`` per axis and
+  ``MAX_STEP_ROTATION_RAD`` of rotation (the rotation vector is clipped to norm 1).
+- ``pd_ee_delta_pos``, 3 numbers: world-frame tip translation, orientation held (the reduced freedom of the
+  low-poly stage).
+- ``affine``, 12 numbers: a 3x4 world-frame affine matrix ``[R | t]`` row-major; ``R`` (projected onto a
+  rotation, its angle clipped to ``MAX_STEP_ROTATION_RAD``) turns the tool about its tip, then the normalised
+  ``t`` (1 = ``MAX_STEP_TRANSLATION_M``, clipped to [-1, 1]) moves the tip.
+- ``pd_joint_delta_pos``, 6 numbers in [-1, 1]: per-joint deltas (x, y, z, yaw, pitch, roll), 1 = the same
+  per-step limits.
+- ``pd_joint_pos``, 6 numbers unnormalised: absolute joint targets (m, m, m, rad, rad, rad); for recording and
+  conversion to the other modes.
+
+A normalised +1 moves or turns the positive way in every mode. Joint targets are clipped to the workspace box
+``WORKSPACE_LOW_M``/``WORKSPACE_HIGH_M`` and the rotation ranges.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.agents.base_agent import BaseAgent, Keyframe
+from mani_skill.agents.controllers import PDJointPosControllerConfig
+from mani_skill.agents.registration import register_agent
+from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
+from mani_skill.utils.structs import Pose
+
+from mani_skill_cataract.agents.keratome.assets import (
+    BLADE_LINK_NAME,
+    HANDLE_LINK_NAME,
+    JOINT_LOWER,
+    JOINT_NAMES,
+    JOINT_UPPER,
+    SHAFT_LINK_NAME,
+    TCP_LINK_NAME,
+    WORKSPACE_HIGH_M,
+    WORKSPACE_LOW_M,
+    urdf_filename,
+)
+from mani_skill_cataract.agents.keratome.blade import BLADE_WIDTHS_MM, BladeGeometry, check_blade_width_mm
+from mani_skill_cataract.agents.keratome.controllers import (
+    KeratomeAffineControllerConfig,
+    KeratomeEEPosControllerConfig,
+    KeratomeEEPoseControllerConfig,
+)
+from mani_skill_cataract.paths import KERATOME_ASSET_DIR
+
+CORNEAL_APEX_Z_M = 0.0125  # the eye's corneal apex above the globe centre (world origin), for the rest pose
+REST_HEIGHT_ABOVE_APEX_M = 0.008
+
+
+@register_agent()
+class Keratome(BaseAgent):
+    """The default 2.75 mm keratome (uid ``keratome``). Subclasses differ only in ``blade`` and ``urdf_path``."""
+
+    uid = "keratome"
+    blade: BladeGeometry = BladeGeometry.from_width_mm(2.75)
+    # Absolute: ManiSkill's EE controllers and loader open it directly.
+    urdf_path = str((KERATOME_ASSET_DIR / urdf_filename(2.75)).resolve())
+    fix_root_link = True
+    disable_self_collisions = True  # there are no collision shapes anyway
+
+    joint_names: tuple[str, ...] = JOINT_NAMES
+    ee_link_name = TCP_LINK_NAME
+
+    MAX_STEP_TRANSLATION_M = 0.2e-3
+    """Per control step (20 Hz: 4 mm/s) tip translation limit, per axis: the speed of a careful incision."""
+    MAX_STEP_ROTATION_RAD = math.radians(2.0)
+    """Per control step (20 Hz: 40 deg/s) rotation limit."""
+
+    # Acceleration drives are mass independent (the links' masses are nominal). Near-critical damping:
+    # stiffness 1e5 s^-2 -> natural frequency 316 rad/s, damping 2 * sqrt(1e5) = 632 s^-1; the tool settles
+    # within a 50 ms control step: measured residual < 0.02 % of a full or a 0.1 step, in every mode
+    # (tests/test_keratome.py asserts < 10 %).
+    DRIVE_STIFFNESS = 1e5
+    DRIVE_DAMPING = 2 * math.sqrt(1e5)
+    DRIVE_FORCE_LIMIT = 1e10
+
+    keyframes = dict(
+        # Tip 8 mm above the corneal apex, blade horizontal, pointing along +x.
+        rest=Keyframe(
+            qpos=np.array([0.0, 0.0, CORNEAL_APEX_Z_M + REST_HEIGHT_ABOVE_APEX_M, 0.0, 0.0, 0.0]),
+            pose=sapien.Pose(),
+        )
+    )
+
+    @property
+    def _controller_configs(self):
+        dt_lim = self.MAX_STEP_TRANSLATION_M
+        dr_lim = self.MAX_STEP_ROTATION_RAD
+        names = list(self.joint_names)
+        gains = dict(
+            stiffness=self.DRIVE_STIFFNESS,
+            damping=self.DRIVE_DAMPING,
+            force_limit=self.DRIVE_FORCE_LIMIT,
+            drive_mode="acceleration",
+        )
+        ee = dict(joint_names=names, ee_link=self.ee_link_name, urdf_path=self.urdf_path, **gains)
+        pd_ee_delta_pose = KeratomeEEPoseControllerConfig(
+            pos_lower=-dt_lim, pos_upper=dt_lim, rot_lower=-dr_lim, rot_upper=dr_lim, **ee
+        )
+        pd_ee_delta_pos = KeratomeEEPosControllerConfig(pos_lower=-dt_lim, pos_upper=dt_lim, **ee)
+        affine = KeratomeAffineControllerConfig(
+            pos_lower=-dt_lim, pos_upper=dt_lim, rot_lower=-dr_lim, rot_upper=dr_lim, **ee
+        )
+        step = np.array([dt_lim] * 3 + [dr_lim] * 3)
+        pd_joint_delta_pos = PDJointPosControllerConfig(
+            names, lower=-step, upper=step, use_delta=True, normalize_action=True, **gains
+        )
+        pd_joint_pos = PDJointPosControllerConfig(
+            names, lower=list(JOINT_LOWER), upper=list(JOINT_UPPER), normalize_action=False, **gains
+        )
+        # The first key is ManiSkill's default control mode.
+        return dict(
+            pd_ee_delta_pose=dict(arm=pd_ee_delta_pose),
+            pd_ee_delta_pos=dict(arm=pd_ee_delta_pos),
+            affine=dict(arm=affine),
+            pd_joint_delta_pos=dict(arm=pd_joint_delta_pos),
+            pd_joint_pos=dict(arm=pd_joint_pos),
+        )
+
+    def _after_loading_articulation(self):
+        # The hand holds the tool: gravity on its (nominal) masses would bias the drives. ManiSkill also does
+        # this when it builds a controller, but only before the GPU sim is initialised; do it unconditionally.
+        for link in self.robot.links:
+            link.disable_gravity = True
+
+    def _after_init(self):
+        links = self.robot.links_map
+        self.tcp = links[self.ee_link_name]
+        """The blade-tip link; its frame is the tool frame of ``BladeGeometry``."""
+        self.blade_link = links[BLADE_LINK_NAME]
+        self.shaft_link = links[SHAFT_LINK_NAME]
+        self.handle_link = links[HANDLE_LINK_NAME]
+
+    @property
+    def tcp_pose(self) -> Pose:
+        """World pose of the blade tip (batched)."""
+        return self.tcp.pose
+
+    @property
+    def tcp_pos(self) -> torch.Tensor:
+        return self.tcp.pose.p
+
+    def sharp_edge_points_world(self, n_per_edge: int) -> torch.Tensor:
+        """(num_envs, 2 * n_per_edge - 1, 3) world positions of points along the sharp edges (tip first)."""
+        pts = torch.as_tensor(self.blade.sharp_edge_points(n_per_edge), dtype=torch.float32, device=self.device)
+        pose = self.tcp.pose
+        rot = quaternion_to_matrix(pose.q)
+        return pose.p[:, None, :] + pts[None] @ rot.transpose(1, 2)
+
+    def is_static(self, threshold: float = 0.2):
+        return torch.max(torch.abs(self.robot.get_qvel()), dim=1)[0] <= threshold
+
+
+@register_agent()
+class Keratome24(Keratome):
+    uid = "keratome_2.4mm"
+    blade = BladeGeometry.from_width_mm(2.4)
+    urdf_path = str((KERATOME_ASSET_DIR / urdf_filename(2.4)).resolve())
+
+
+@register_agent()
+class Keratome22(Keratome):
+    uid = "keratome_2.2mm"
+    blade = BladeGeometry.from_width_mm(2.2)
+    urdf_path = str((KERATOME_ASSET_DIR / urdf_filename(2.2)).resolve())
+
+
+KERATOME_UIDS: dict[float, str] = {2.75: "keratome", 2.4: "keratome_2.4mm", 2.2: "keratome_2.2mm"}
+assert set(KERATOME_UIDS) == set(BLADE_WIDTHS_MM)
+
+
+def keratome_uid_for_width(width_mm: float) -> str:
+    """The registered agent uid of the keratome of ``width_mm``; ValueError (listing the accepted) otherwise."""
+    return KERATOME_UIDS[check_blade_width_mm(width_mm)]

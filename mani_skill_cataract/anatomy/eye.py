@@ -1,0 +1,90 @@
+"""The eye of a running environment: its dimensions, derived geometry, and queries on world points."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
+from mani_skill_cataract.anatomy.meshes import build_meshes, write_meshes
+from mani_skill_cataract.anatomy.params import EyeParams
+from mani_skill_cataract.anatomy.tissue import tissue_at
+from mani_skill_cataract.paths import EYE_ASSET_DIR
+
+
+class Eye:
+    """The eyes of ``B`` parallel environments (one per sub-scene), on the env's device.
+
+    Attributes:
+        params: one :class:`EyeParams` per environment (all equal unless anatomy is randomised).
+        geometry: the batched :class:`EyeGeometry` (metres).
+    """
+
+    def __init__(self, params: Sequence[EyeParams], device: torch.device | str = "cpu"):
+        self.params: tuple[EyeParams, ...] = tuple(params)
+        self.geometry: EyeGeometry = build_geometry(self.params, device=device)
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.params)
+
+    @property
+    def apex_m(self) -> torch.Tensor:
+        """(B, 3) world position of the corneal apex."""
+        g = self.geometry
+        z = torch.zeros(g.batch_size, 3, device=g.device)
+        z[:, 2] = g.apex_z
+        return z
+
+    @property
+    def limbus_radius_m(self) -> torch.Tensor:
+        """(B,) radius of the clear cornea, where the limbus begins (half the HVID)."""
+        return self.geometry.r_l
+
+    @property
+    def cornea_center_m(self) -> torch.Tensor:
+        """(B, 3) the cornea's geometric centre: midway through its thickness on the optical axis."""
+        c = self.apex_m
+        c[:, 2] -= self.geometry.t_c / 2
+        return c
+
+    def tissue_at(self, points_m: torch.Tensor) -> torch.Tensor:
+        """Labels (uint8, values of :class:`~mani_skill_cataract.anatomy.Tissue`) of world points.
+
+        ``points_m`` is (B, N, 3), or (N, 3) for a single environment.
+        """
+        return tissue_at(self.geometry, points_m)
+
+    def surface_distance_m(self, points_m: torch.Tensor) -> torch.Tensor:
+        """Signed distance (m) from world points (B, N, 3) to the eye's outer surface, positive outside."""
+        return self.geometry.surface_distance(points_m.to(self.geometry.device, self.geometry.R_g.dtype))
+
+
+def mesh_dir(params: EyeParams, stage: str, cache_dir: Path | None = None) -> Path:
+    """Folder holding the meshes of ``params`` at ``stage``.
+
+    The default eye's meshes ship in ``assets/``; any other eye's are generated once and cached (under
+    ``$MANI_SKILL_CATARACT_CACHE`` or ``~/.cache/mani_skill_cataract``), keyed by its dimensions.
+    """
+    if params == EyeParams():
+        return EYE_ASSET_DIR / stage
+    root = cache_dir or Path(os.environ.get("MANI_SKILL_CATARACT_CACHE", Path.home() / ".cache" / "mani_skill_cataract"))
+    key = hashlib.sha256(json.dumps(params.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+    out = root / "eyes" / stage / key
+    if (out / "params.json").is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=out.parent))
+    write_meshes(build_meshes(params, stage), tmp)
+    (tmp / "params.json").write_text(json.dumps(params.to_dict(), sort_keys=True))
+    try:
+        os.replace(tmp, out)
+    except OSError:  # another process cached the same eye first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out

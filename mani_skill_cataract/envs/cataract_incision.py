@@ -1,0 +1,260 @@
+"""CataractIncision-v1: the incision phase of cataract surgery with a keratome on a parametric human eye.
+
+Scene: a kinematic eye (cornea, limbus, sclera with episcleral vessels, iris, lens, optic nerve) on a surgical
+drape, the keratome agent, and three 128x128 RGB sensor cameras as in the reference paper: ``top`` (the
+microscope's view down the optical axis), ``side`` (upper side view from the patient's inferior side) and
+``corner`` (upper corner view). A 512x512 ``render_camera`` serves ``render()``.
+
+Frames follow the brief: the globe's centre at the world origin, the optical axis +z; in the top camera +x is
+to the right and +y to the top of the image. The temporal side, where a clear corneal incision is usually
+made, is +x (the optic nerve leaves nasally, toward -x).
+
+Keyword arguments (beyond ManiSkill's):
+
+- ``stage``: ``"high_poly"`` (default: smooth, textured, 6-DoF control by default) or ``"low_poly"`` (flat
+  shaded, no textures, translation-only ``pd_ee_delta_pos`` control by default): the curriculum's two stages.
+- ``blade_width_mm``: 2.75 (default), 2.4 or 2.2; selects the keratome agent.
+- ``eye_params``: dict of :class:`~mani_skill_cataract.anatomy.EyeParams` fields to change from the defaults.
+- ``randomize_anatomy``: sample every dimension within its published range per sub-scene at each
+  reconfiguration (seeded by the reset seed); with it ``reconfiguration_freq`` defaults to 1, i.e. a new eye
+  every episode. Meshes of eyes other than the default are generated once and cached.
+
+Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternion of the blade tip) and
+``edge_to_eye_distance`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
+negative once the edge is in tissue; the paper's proximity input).
+
+Only reward mode ``"none"`` exists until the task's semantics (reward, success, failure) are defined.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import sapien
+import torch
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs import Actor
+from mani_skill.utils.structs.types import SceneConfig, SimConfig
+
+from mani_skill_cataract.agents.keratome import Keratome, keratome_uid_for_width
+from mani_skill_cataract.anatomy import Eye, EyeParams
+from mani_skill_cataract.anatomy.eye import mesh_dir
+from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, RENDER_MESH, RENDERED_PARTS, STAGES
+from mani_skill_cataract.paths import EYE_ASSET_DIR
+from mani_skill_cataract.rendering import select_render_backend
+
+# Default control mode per stage: the low-poly stage has fewer degrees of freedom (the paper's curriculum).
+STAGE_CONTROL_MODE = {"low_poly": "pd_ee_delta_pos", "high_poly": "pd_ee_delta_pose"}
+
+SENSOR_SIZE = 128
+CAMERA_DISTANCE_M = 0.07
+CAMERA_FOV_RAD = math.radians(20.0)  # the eye's visible part (about 20 mm across) fills the frame at 70 mm
+START_HEIGHT_ABOVE_APEX_M = (1.0e-3, 5.0e-3)
+START_RADIUS_M = 8.0e-3
+START_PITCH_RAD = (math.radians(10.0), math.radians(35.0))
+START_ROLL_RAD = math.radians(10.0)
+EDGE_SAMPLES_PER_EDGE = 9
+
+
+@register_env("CataractIncision-v1", max_episode_steps=200)
+class CataractIncisionEnv(BaseEnv):
+    """Cataract-surgery incision with a keratome (see the module docstring for arguments and frames)."""
+
+    SUPPORTED_ROBOTS = ["keratome", "keratome_2.4mm", "keratome_2.2mm"]
+    SUPPORTED_REWARD_MODES = ["none"]
+    agent: Keratome
+
+    def __init__(
+        self,
+        *args,
+        stage: str = "high_poly",
+        blade_width_mm: float = 2.75,
+        eye_params: dict[str, Any] | None = None,
+        randomize_anatomy: bool = False,
+        robot_uids: str | None = None,
+        control_mode: str | None = None,
+        render_backend: str = "gpu",
+        reconfiguration_freq: int | None = None,
+        **kwargs,
+    ):
+        if stage not in STAGES:
+            raise ValueError(f"stage={stage!r} is not accepted; use one of {list(STAGES)}")
+        self.stage = stage
+        uid = keratome_uid_for_width(blade_width_mm)
+        if robot_uids is not None and robot_uids != uid:
+            raise ValueError(
+                f"robot_uids={robot_uids!r} does not match blade_width_mm={blade_width_mm}; pass blade_width_mm "
+                f"(accepted robot_uids: {self.SUPPORTED_ROBOTS})"
+            )
+        control_mode = control_mode or STAGE_CONTROL_MODE[stage]
+        accepted = ("pd_joint_pos", "pd_joint_delta_pos", "pd_ee_delta_pos", "pd_ee_delta_pose", "affine")
+        if control_mode not in accepted:
+            raise ValueError(f"control_mode={control_mode!r} is not accepted; use one of {list(accepted)}")
+        self.eye_overrides = dict(eye_params or {})
+        self.default_eye_params = EyeParams.from_overrides(self.eye_overrides)
+        self.randomize_anatomy = bool(randomize_anatomy)
+        if reconfiguration_freq is None and self.randomize_anatomy:
+            reconfiguration_freq = 1
+        self.eye: Eye | None = None
+        super().__init__(
+            *args,
+            robot_uids=uid,
+            control_mode=control_mode,
+            render_backend=select_render_backend(render_backend),
+            reconfiguration_freq=reconfiguration_freq,
+            **kwargs,
+        )
+
+    # ---------------------------------------------------------------------------------------------- config
+    @property
+    def _default_sim_config(self):
+        # The tool is position driven and nothing collides: gravity only biases the drives.
+        return SimConfig(sim_freq=100, control_freq=20, scene_config=SceneConfig(gravity=np.zeros(3)))
+
+    def _camera_pose(self, view: str) -> sapien.Pose:
+        # Aim a little below the apex, at the limbus's height, so the cornea and limbus sit mid-frame.
+        target = np.array([0.0, 0.0, float(Eye([self.default_eye_params]).apex_m[0, 2]) - 1.5e-3])
+        d = CAMERA_DISTANCE_M
+        if view == "top":
+            return sapien_utils.look_at(target + [0, 0, d], target, up=[0, 1, 0])
+        if view == "side":  # from the patient's inferior side (-y), 35 deg above the iris plane
+            e = math.radians(35.0)
+            return sapien_utils.look_at(target + d * np.array([0, -math.cos(e), math.sin(e)]), target)
+        if view == "corner":  # from the inferior-temporal corner, 50 deg above the iris plane
+            e, a = math.radians(50.0), math.radians(-45.0)
+            return sapien_utils.look_at(target + d * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)]), target)
+        if view == "human":
+            e, a = math.radians(40.0), math.radians(-60.0)
+            return sapien_utils.look_at(target + 1.2 * d * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)]), target)
+        raise KeyError(view)
+
+    @property
+    def _default_sensor_configs(self):
+        return [
+            CameraConfig(uid, self._camera_pose(uid), SENSOR_SIZE, SENSOR_SIZE, CAMERA_FOV_RAD, 0.005, 0.5)
+            for uid in ("top", "side", "corner")
+        ]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        # The default shader blends alpha, so the cornea renders as glass for people watching.
+        return CameraConfig("render_camera", self._camera_pose("human"), 512, 512, CAMERA_FOV_RAD, 0.005, 0.5, shader_pack="default")
+
+    # ---------------------------------------------------------------------------------------------- scene
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, sapien.Pose())
+
+    def _load_lighting(self, options: dict):
+        # Microscope-style coaxial light from above plus a soft fill; no shadows (cost on software Vulkan).
+        self.scene.set_ambient_light([0.35, 0.35, 0.35])
+        self.scene.add_directional_light([0.2, 0.3, -1.0], [1.6, 1.55, 1.5])
+        self.scene.add_directional_light([-0.5, -0.3, -0.4], [0.35, 0.35, 0.4])
+
+    def _load_scene(self, options: dict):
+        if self.randomize_anatomy:
+            params = [
+                EyeParams.sample(np.random.default_rng(int(self._batched_episode_rng[i].randint(2**31))), fixed=self.eye_overrides)
+                for i in range(self.num_envs)
+            ]
+        else:
+            params = [self.default_eye_params] * self.num_envs
+        self.eye = Eye(params, device=self.device)
+        materials = self._materials()
+        self.eye_parts: dict[str, Actor] = {}
+        shared = len(set(params)) == 1
+        for part in RENDERED_PARTS:
+            if shared:
+                self.eye_parts[part] = self._build_part(part, mesh_dir(params[0], self.stage), materials[part], None)
+            else:
+                actors = [self._build_part(part, mesh_dir(p, self.stage), materials[part], i) for i, p in enumerate(params)]
+                self.eye_parts[part] = Actor.merge(actors, name=part)
+        self.drape = self._build_drape()
+
+    def _materials(self) -> dict[str, sapien.render.RenderMaterial]:
+        out = {}
+        for part, look in APPEARANCE.items():
+            mat = sapien.render.RenderMaterial(base_color=list(look["base_color"]), roughness=look["roughness"], metallic=look["metallic"])
+            if self.stage == "high_poly" and look["texture"]:
+                # Mipmaps: a 1024-texel texture drawn over ~100 pixels would otherwise alias and thrash caches.
+                mat.base_color_texture = sapien.render.RenderTexture2D(str(EYE_ASSET_DIR / "textures" / look["texture"]), mipmap_levels=6)
+                mat.base_color = [1.0, 1.0, 1.0, look["base_color"][3]]
+            out[part] = mat
+        return out
+
+    def _build_part(self, part: str, folder, material, scene_idx: int | None) -> Actor:
+        builder = self.scene.create_actor_builder()
+        builder.add_visual_from_file(str(folder / f"{RENDER_MESH[part]}.glb"), material=material)
+        name = part
+        if scene_idx is not None:
+            builder.set_scene_idxs([scene_idx])
+            name = f"{part}-{scene_idx}"
+        builder.initial_pose = sapien.Pose()
+        return builder.build_static(name=name)
+
+    def _build_drape(self) -> Actor:
+        # A surgical drape around the eye: the dark field the eye is seen against.
+        builder = self.scene.create_actor_builder()
+        builder.add_cylinder_visual(
+            pose=sapien.Pose([0, 0, DRAPE_HEIGHT_M], [0.7071068, 0, 0.7071068, 0]),
+            radius=0.06, half_length=0.0005,
+            material=sapien.render.RenderMaterial(base_color=[0.12, 0.3, 0.33, 1.0], roughness=0.9),
+        )
+        builder.initial_pose = sapien.Pose()
+        return builder.build_static(name="drape")
+
+    @property
+    def segmentation_ids(self) -> dict[str, int]:
+        """Segmentation id of every eye part, the drape, and each keratome link (``keratome/<link>``)."""
+        ids = {name: int(actor.per_scene_id) for name, actor in self.eye_parts.items()}
+        ids["drape"] = int(self.drape.per_scene_id)
+        for link in self.agent.robot.links:
+            ids[f"keratome/{link.name}"] = int(link.per_scene_id)
+        return ids
+
+    # ---------------------------------------------------------------------------------------------- episode
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        """The tool starts at a random pose above the eye, its tip 1-5 mm above the apex's height.
+
+        Every point of the tool then lies outside the eye: the blade is pitched tip-down, so the rest of the
+        tool is higher than the tip, and no part of the eye is higher than its apex.
+        """
+        b = len(env_idx)
+        dev = self.device
+        u = lambda lo, hi: lo + (hi - lo) * torch.rand(b, device=dev)  # noqa: E731
+        r = START_RADIUS_M * torch.sqrt(torch.rand(b, device=dev))
+        phi = u(-math.pi, math.pi)
+        apex_z = self.eye.apex_m[env_idx, 2]
+        qpos = torch.stack(
+            [
+                r * torch.cos(phi),
+                r * torch.sin(phi),
+                apex_z + u(*START_HEIGHT_ABOVE_APEX_M),
+                u(-math.pi, math.pi),
+                u(*START_PITCH_RAD),
+                u(-START_ROLL_RAD, START_ROLL_RAD),
+            ],
+            dim=1,
+        )
+        self.agent.reset(qpos)
+
+    def _get_obs_extra(self, info: dict):
+        return dict(tcp_pose=self.agent.tcp_pose.raw_pose, edge_to_eye_distance=self.edge_to_eye_distance()[:, None])
+
+    def edge_to_eye_distance(self) -> torch.Tensor:
+        """(B,) signed distance (m) from the blade's sharp edge to the eye's outer surface."""
+        pts = self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE)
+        return self.eye.surface_distance_m(pts).min(dim=1).values.to(torch.float32)
+
+    def evaluate(self) -> dict:
+        return dict()
+
+    def step(self, action):
+        if action is not None and not isinstance(action, dict):
+            values = torch.as_tensor(action)
+            if values.is_floating_point() and not torch.isfinite(values).all():
+                raise ValueError(f"action contains NaN or infinite values: {action}")
+        return super().step(action)

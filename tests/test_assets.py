@@ -1,0 +1,47 @@
+"""The committed assets are exactly what the generator produces, and an installed wheel finds them."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from mani_skill_cataract.paths import ASSET_DIR
+from mani_skill_cataract.tools.generate_assets import generate, sha256
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_committed_assets_match_their_manifest():
+    manifest = json.loads((ASSET_DIR / "MANIFEST.json").read_text())
+    assert any(k.startswith("eye/high_poly/tissue/") for k in manifest)
+    assert any(k.startswith("keratome/") and k.endswith(".urdf") for k in manifest)
+    for rel, digest in manifest.items():
+        assert sha256(ASSET_DIR / rel) == digest, rel
+
+
+def test_regenerating_the_assets_reproduces_them_byte_for_byte(tmp_path):
+    regenerated = generate(tmp_path / "assets")
+    committed = json.loads((ASSET_DIR / "MANIFEST.json").read_text())
+    assert regenerated == committed
+
+
+def test_a_regular_wheel_install_finds_the_assets(tmp_path):
+    wheel_dir, site = tmp_path / "wheel", tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(wheel_dir), str(REPO)],
+        check=True,
+    )
+    (wheel,) = wheel_dir.glob("mani_skill_cataract-*.whl")
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)], check=True)
+    probe = (
+        "import json, mani_skill_cataract.paths as p;"
+        "m = json.loads((p.ASSET_DIR / 'MANIFEST.json').read_text());"
+        "missing = [k for k in m if not (p.ASSET_DIR / k).is_file()];"
+        "print(p.ASSET_DIR); assert not missing, missing"
+    )
+    env = dict(os.environ, PYTHONPATH=str(site))
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert Path(out.stdout.strip()).resolve() == (site / "mani_skill_cataract" / "assets").resolve()
