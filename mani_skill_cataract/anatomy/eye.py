@@ -47,13 +47,6 @@ class Eye:
         """(B,) radius of the clear cornea, where the limbus begins (half the HVID)."""
         return self.geometry.r_l
 
-    @property
-    def cornea_center_m(self) -> torch.Tensor:
-        """(B, 3) the cornea's geometric centre: midway through its thickness on the optical axis."""
-        c = self.apex_m
-        c[:, 2] -= self.geometry.t_c / 2
-        return c
-
     def tissue_at(self, points_m: torch.Tensor) -> torch.Tensor:
         """Labels (uint8, values of :class:`~mani_skill_cataract.anatomy.Tissue`) of world points.
 

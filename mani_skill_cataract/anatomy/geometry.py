@@ -125,24 +125,6 @@ class EyeGeometry:
     def device(self) -> torch.device:
         return self.R_g.device
 
-    def to(self, device) -> "EyeGeometry":
-        moved = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            moved[f.name] = v.to(device) if isinstance(v, torch.Tensor) else v
-        return EyeGeometry(**moved)
-
-    def select(self, index) -> "EyeGeometry":
-        """The geometry of a subset of environments (index: int, list or tensor)."""
-        if isinstance(index, int):
-            index = [index]
-        picked = {}
-        idx = torch.as_tensor(index, device=self.device, dtype=torch.long)
-        for f in fields(self):
-            v = getattr(self, f.name)
-            picked[f.name] = v[idx] if isinstance(v, torch.Tensor) else [v[i] for i in idx.tolist()]
-        return EyeGeometry(**picked)
-
     # ---- profile functions; every scalar argument broadcasts as (B, 1) against (B, N) -------------------
     def _b(self, x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         return x.reshape(-1, *([1] * (like.dim() - 1)))
@@ -185,15 +167,13 @@ class EyeGeometry:
         theta = _bisect(radius_at, r, torch.zeros_like(r), torch.full_like(r, math.pi / 2))
         return b(self.z_ca) + (R_a - self.cornea_thickness(R_a * torch.sin(theta))) * torch.cos(theta)
 
-    def sclera_inner_alpha_at_r(self, r: torch.Tensor, back: bool = False) -> torch.Tensor:
-        """Polar angle of the point on the inner scleral surface at cylindrical radius r (front or back half)."""
+    def sclera_inner_alpha_at_r(self, r: torch.Tensor) -> torch.Tensor:
+        """Polar angle of the point on the inner scleral surface at cylindrical radius r (front half)."""
         R_g = self._b(self.R_g, r)
 
         def radius_at(alpha):
             return (R_g - self.sclera_thickness(alpha)) * torch.sin(alpha)
 
-        if back:
-            return _bisect(lambda a: -radius_at(a), -r, torch.full_like(r, math.pi / 2), torch.full_like(r, math.pi))
         return _bisect(radius_at, r, torch.zeros_like(r), torch.full_like(r, math.pi / 2))
 
     def sclera_inner_alpha_at_z(self, z: torch.Tensor) -> torch.Tensor:

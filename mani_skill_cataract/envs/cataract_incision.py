@@ -60,6 +60,13 @@ START_ROLL_RAD = math.radians(10.0)
 EDGE_SAMPLES_PER_EDGE = 9
 
 
+def _needs_rendering(obs_mode: str | None) -> bool:
+    """Whether an obs mode asks for camera data (ManiSkill's default obs mode is "state")."""
+    if obs_mode is None:
+        return False
+    return any(k in obs_mode for k in ("rgb", "depth", "segmentation", "pointcloud", "sensor_data", "normal", "albedo", "position"))
+
+
 @register_env("CataractIncision-v1", max_episode_steps=200)
 class CataractIncisionEnv(BaseEnv):
     """Cataract-surgery incision with a keratome (see the module docstring for arguments and frames)."""
@@ -100,11 +107,20 @@ class CataractIncisionEnv(BaseEnv):
         if reconfiguration_freq is None and self.randomize_anatomy:
             reconfiguration_freq = 1
         self.eye: Eye | None = None
+        # Cameras aim a little below the apex, at the limbus's height, so cornea and limbus sit mid-frame.
+        self._view_target = np.array([0.0, 0.0, float(Eye([self.default_eye_params]).apex_m[0, 2]) - 1.5e-3])
+        render_backend = select_render_backend(render_backend)
+        obs_mode = kwargs.get("obs_mode") or (args[1] if len(args) > 1 else None)
+        if render_backend == "none" and (kwargs.get("render_mode") or _needs_rendering(obs_mode)):
+            raise ValueError(
+                f"render_backend='none' cannot serve obs_mode={obs_mode!r} / render_mode={kwargs.get('render_mode')!r}; "
+                "use a state obs mode ('state', 'state_dict') without render_mode, or a render backend ('gpu', 'cpu')"
+            )
         super().__init__(
             *args,
             robot_uids=uid,
             control_mode=control_mode,
-            render_backend=select_render_backend(render_backend),
+            render_backend=render_backend,
             reconfiguration_freq=reconfiguration_freq,
             **kwargs,
         )
@@ -116,8 +132,7 @@ class CataractIncisionEnv(BaseEnv):
         return SimConfig(sim_freq=100, control_freq=20, scene_config=SceneConfig(gravity=np.zeros(3)))
 
     def _camera_pose(self, view: str) -> sapien.Pose:
-        # Aim a little below the apex, at the limbus's height, so the cornea and limbus sit mid-frame.
-        target = np.array([0.0, 0.0, float(Eye([self.default_eye_params]).apex_m[0, 2]) - 1.5e-3])
+        target = self._view_target
         d = CAMERA_DISTANCE_M
         if view == "top":
             return sapien_utils.look_at(target + [0, 0, d], target, up=[0, 1, 0])
@@ -207,13 +222,22 @@ class CataractIncisionEnv(BaseEnv):
         return builder.build_static(name="drape")
 
     @property
-    def segmentation_ids(self) -> dict[str, int]:
-        """Segmentation id of every eye part, the drape, and each keratome link (``keratome/<link>``)."""
-        ids = {name: int(actor.per_scene_id) for name, actor in self.eye_parts.items()}
-        ids["drape"] = int(self.drape.per_scene_id)
+    def segmentation_ids(self) -> dict[str, int | torch.Tensor]:
+        """Segmentation id of every eye part, the drape, and each keratome link (``keratome/<link>``).
+
+        An id is an int when it is the same in every sub-scene (always, unless anatomy is randomised on the
+        GPU, where each sub-scene's eye is its own actor and the value is a (num_envs,) tensor).
+        """
+
+        def seg_id(obj):
+            ids = obj.per_scene_id
+            return int(ids[0]) if bool((ids == ids[0]).all()) else ids
+
+        out = {name: seg_id(actor) for name, actor in self.eye_parts.items()}
+        out["drape"] = seg_id(self.drape)
         for link in self.agent.robot.links:
-            ids[f"keratome/{link.name}"] = int(link.per_scene_id)
-        return ids
+            out[f"keratome/{link.name}"] = seg_id(link)
+        return out
 
     # ---------------------------------------------------------------------------------------------- episode
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
