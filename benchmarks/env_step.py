@@ -54,8 +54,8 @@ def time_steps(env, steps: int, rng: np.random.Generator) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=30, help="env steps per environment per round")
-    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=15, help="env steps per environment per round")
+    parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--obs-modes", nargs="+", default=["state", "rgb"])
     parser.add_argument("--control-mode", default="pd_ee_delta_pose")
     args = parser.parse_args()

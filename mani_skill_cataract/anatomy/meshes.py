@@ -317,8 +317,12 @@ def profiles(geo: EyeGeometry, detail: Detail) -> dict[str, tuple[np.ndarray, bo
     return out
 
 
-def render_profiles(geo: EyeGeometry, detail: Detail) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
-    """Open (r, z) polylines of the drawn surfaces, ordered so their faces look outward: name -> pieces."""
+def render_profiles(geo: EyeGeometry, detail: Detail) -> dict[str, list[tuple[np.ndarray, np.ndarray, bool]]]:
+    """Open (r, z) polylines of the drawn surfaces: name -> pieces of (points, texture v, faces the axis).
+
+    Surfaces are drawn one-sided: most face up and away from the axis, toward the cameras; the pupil's rim
+    faces the axis, so it is seen across the pupil.
+    """
     g = geo
     f = lambda name: float(getattr(g, name)[0])  # noqa: E731
     n = detail.render_arc
@@ -332,19 +336,20 @@ def render_profiles(geo: EyeGeometry, detail: Detail) -> dict[str, list[tuple[np
     a = np.linspace(math.asin((r_l + w) / R_g), math.acos(DRAPE_HEIGHT_M / R_g) + 0.05, 2 * n + 1)
     sclera = np.stack([R_g * np.sin(a), R_g * np.cos(a)], 1)
     r_p, r_i, t_i = f("r_pupil"), f("r_iris"), f("t_iris")
-    ri = np.linspace(r_p, r_i, n + 1)
+    # The opaque corneal band hides the iris's periphery: drawing it would only cost fill.
+    ri = np.linspace(r_p, min(r_i, band_r[0]), n + 1)
     iris_top = np.stack([ri, _np(g.iris_back_z, ri) + t_i], 1)
     back_p = float(_np(g.iris_back_z, np.array([r_p]))[0])
     iris_rim = np.array([[r_p, back_p], [r_p, back_p + t_i]])
-    rl = np.linspace(0.0, min(r_p * 1.05, f("r_le")), n + 1)
+    rl = np.linspace(0.0, min(r_p, f("r_le")), n + 1)
     lens = np.stack([rl, _np(g.lens_anterior_z, rl)], 1)
     v = lambda pts, lo, hi: (pts[:, 0] - lo) / (hi - lo)  # noqa: E731
     return {
-        "cornea": [(band, v(band, band_r[0], r_l)), (reflex, np.zeros(len(reflex)))],
-        "limbus": [(limbus, v(limbus, r_l, r_l + w))],
-        "sclera": [(sclera, (a - a[0]) / (math.pi - a[0]))],
-        "iris": [(iris_top, v(iris_top, r_p, r_i)), (iris_rim, np.zeros(2))],
-        "lens": [(lens, np.zeros(len(lens)))],
+        "cornea": [(band, v(band, band_r[0], r_l), False), (reflex, np.zeros(len(reflex)), False)],
+        "limbus": [(limbus, v(limbus, r_l, r_l + w), False)],
+        "sclera": [(sclera, (a - a[0]) / (math.pi - a[0]), False)],
+        "iris": [(iris_top, v(iris_top, r_p, r_i), False), (iris_rim, np.zeros(2), True)],
+        "lens": [(lens, np.zeros(len(lens)), False)],
     }
 
 
@@ -387,12 +392,12 @@ def build_meshes(params: EyeParams, stage: str) -> dict[str, trimesh.Trimesh]:
     meshes["lens_capsule"] = trimesh.util.concatenate([lens_outer, inner_flipped])
     for name, pieces in render_profiles(geo, d).items():
         surfaces = []
-        for pts, v in pieces:
+        for pts, v, faces_axis in pieces:
             surf = revolve(pts, False, d.render_azimuth, v if d.textured else None, d.smooth)
-            # Open surfaces are drawn from one side: face away from the axis and upward, where cameras are.
-            centroid = surf.triangles_center
-            outward = np.concatenate([centroid[:, :2], np.abs(centroid[:, 2:]) * 0 + 1e-3], axis=1)
-            if (surf.face_normals * outward).sum(1).mean() < 0:
+            centre = surf.triangles_center
+            radial = np.concatenate([centre[:, :2], np.zeros((len(centre), 1))], axis=1)
+            wanted = -radial if faces_axis else radial + np.array([0.0, 0.0, 1e-3])
+            if (surf.face_normals * wanted).sum(1).mean() < 0:
                 surf.faces = surf.faces[:, ::-1]
             surfaces.append(surf)
         meshes[f"render/{name}"] = trimesh.util.concatenate(surfaces)
