@@ -120,13 +120,16 @@ def test_dimensions_measured_on_the_meshes_match_the_parameters(stage):
     tol = 0.05
     epi, endo = load(stage, "cornea_epithelium"), load(stage, "cornea_endothelium")
     cornea = trimesh.util.concatenate([load(stage, n) for n in ("cornea_epithelium", "cornea_bowman", "cornea_stroma", "cornea_endothelium")])
-    r_epi = np.linalg.norm(epi.vertices[:, :2], axis=1)
-    assert 2 * r_epi.max() / MM == pytest.approx(p.cornea_diameter_mm, abs=tol)
+    # Diameter: where a horizontal line through the cornea's edge enters and leaves the epithelium's solid.
+    g = build_geometry(p, dtype=torch.float64)
+    r_l = float(g.r_l[0])
+    z_edge = float(g.z_ca[0]) + np.sqrt(float(g.R_a[0]) ** 2 - r_l**2) - 0.02 * MM  # inside the 0.05 mm layer
+    loc, _, _ = epi.ray.intersects_location([[-0.02, 1e-7, z_edge]], [[1, 0, 0]], multiple_hits=True)
+    assert (loc[:, 0].max() - loc[:, 0].min()) / MM == pytest.approx(p.cornea_diameter_mm, abs=tol)
     apex = axis_hits(epi)[0]
     posterior_apex = axis_hits(endo)[-1]
     assert (apex - posterior_apex) / MM == pytest.approx(p.cornea_central_thickness_mm, abs=tol)
     # Peripheral thickness: along the anterior normal at the pachymetry ring (a ray toward the sphere's centre).
-    g = build_geometry(p, dtype=torch.float64)
     centre = np.array([0, 0, float(g.z_ca[0])])
     rp = PERIPHERAL_PACHYMETRY_RADIUS_MM * MM
     surface = centre + np.array([rp, 1e-7, np.sqrt(float(g.R_a[0]) ** 2 - rp**2)])

@@ -30,7 +30,7 @@ from mani_skill_cataract.envs.cataract_incision import (
 ENV_ID = "CataractIncision-v1"
 CAMERAS = ("top", "side", "corner")
 SIZE = 128
-STATE_DIM = 6 + 6 + 7 + 1  # qpos, qvel, extra/tcp_pose, extra/edge_to_eye_distance
+STATE_DIM = 6 + 6 + 7 + 1  # qpos, qvel, extra/tcp_pose, extra/edge_to_eye_distance_m
 STEP_M = 0.2e-3  # Keratome.MAX_STEP_TRANSLATION_M: a normalised action of 1
 # A pose whose blade tip is 2 mm above the corneal apex, 3 mm temporal, pitched tip-down: every camera sees it.
 TOOL_QPOS_ABOVE_CORNEA = (0.003, 0.0, 0.0145, 0.0, 0.4, 0.0)
@@ -122,8 +122,8 @@ def _check_batched_obs(obs, mode: str):
     else:
         assert obs["agent"]["qpos"].shape == (1, 6) and obs["agent"]["qvel"].shape == (1, 6)
         assert obs["extra"]["tcp_pose"].shape == (1, 7) and obs["extra"]["tcp_pose"].dtype == torch.float32
-        assert obs["extra"]["edge_to_eye_distance"].shape == (1, 1)
-        assert obs["extra"]["edge_to_eye_distance"].dtype == torch.float32
+        assert obs["extra"]["edge_to_eye_distance_m"].shape == (1, 1)
+        assert obs["extra"]["edge_to_eye_distance_m"].dtype == torch.float32
         assert torch.allclose(obs["extra"]["tcp_pose"][:, 3:].norm(dim=1), torch.ones(1), atol=1e-5)  # unit quaternion
     if mode == "state_dict":
         assert set(obs) == {"agent", "extra"}
@@ -167,13 +167,9 @@ def test_obs_modes(make_env, mode):
     obs, _ = env.reset(seed=0)
     _check_batched_obs(obs, mode)
     env.action_space.seed(0)
-    dims = set()
     for _ in range(2):
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         _check_batched_obs(obs, mode)
-        if mode == "state":
-            dims.add(obs.shape[1])
-    assert len(dims) <= 1
     assert terminated.shape == (1,) and truncated.shape == (1,)
 
     # The same env behind CPUGymWrapper: numpy, no batch dimension, inside the observation space.
@@ -189,7 +185,7 @@ def test_obs_modes(make_env, mode):
         assert obs.shape == (STATE_DIM,) and obs.dtype == np.float32
     if mode == "rgb":
         assert obs["sensor_data"]["top"]["rgb"].shape == (SIZE, SIZE, 3)
-        assert obs["extra"]["tcp_pose"].shape == (7,) and obs["extra"]["edge_to_eye_distance"].shape == (1,)
+        assert obs["extra"]["tcp_pose"].shape == (7,) and obs["extra"]["edge_to_eye_distance_m"].shape == (1,)
 
 
 def test_state_obs_is_the_flattened_state_dict(make_env):
@@ -197,12 +193,12 @@ def test_state_obs_is_the_flattened_state_dict(make_env):
     tree = make_env(obs_mode="state_dict")
     a, _ = flat.reset(seed=11)
     b, _ = tree.reset(seed=11)
-    parts = [b["agent"]["qpos"], b["agent"]["qvel"], b["extra"]["tcp_pose"], b["extra"]["edge_to_eye_distance"]]
+    parts = [b["agent"]["qpos"], b["agent"]["qvel"], b["extra"]["tcp_pose"], b["extra"]["edge_to_eye_distance_m"]]
     assert torch.allclose(a, torch.cat(parts, dim=1), atol=1e-7)
     # The extras describe the tool: tcp_pose is the blade tip's pose.
     u = tree.unwrapped
     assert torch.allclose(b["extra"]["tcp_pose"], u.agent.tcp_pose.raw_pose, atol=1e-7)
-    assert torch.allclose(b["extra"]["edge_to_eye_distance"][:, 0], u.edge_to_eye_distance(), atol=1e-7)
+    assert torch.allclose(b["extra"]["edge_to_eye_distance_m"][:, 0], u.edge_to_eye_distance(), atol=1e-7)
 
 
 # --------------------------------------------------------------------------------------------- cameras
@@ -296,7 +292,7 @@ def test_tool_starts_outside_the_eye(make_env):
         pts = _tool_points_world(agent)
         labels = u.eye.tissue_at(pts)
         assert (labels == Tissue.AIR).all(), (seed, labels.unique())
-        assert obs["extra"]["edge_to_eye_distance"].item() > 0, seed
+        assert obs["extra"]["edge_to_eye_distance_m"].item() > 0, seed
         tip = agent.tcp_pos[0]
         height = (tip[2] - u.eye.apex_m[0, 2]).item()
         assert START_HEIGHT_ABOVE_APEX_M[0] - 1e-6 <= height <= START_HEIGHT_ABOVE_APEX_M[1] + 1e-6, (seed, height)
@@ -314,7 +310,7 @@ def test_edge_distance_turns_negative_in_tissue(make_env):
     # Tip 0.2 mm into the cornea on the axis, blade horizontal.
     u.agent.robot.set_qpos(torch.tensor([[0.0, 0.0, apex - 0.2e-3, 0.0, 0.0, 0.0]]))
     obs = u.get_obs()
-    assert obs["extra"]["edge_to_eye_distance"].item() < 0
+    assert obs["extra"]["edge_to_eye_distance_m"].item() < 0
     assert u.eye.tissue_at(u.agent.tcp_pos[:, None, :]).item() in [int(t) for t in CORNEA_LAYERS]
 
 
@@ -457,10 +453,11 @@ def _mentions(*fragments: str) -> str:
         (dict(eye_params=dict(cornea_radius_mm=7.8)), _mentions("unknown eye parameter", "cornea_radius_mm", "accepted", "cornea_anterior_radius_mm", "vessel_seed")),
         (dict(eye_params=dict(cornea_diameter_mm=15.0)), _mentions("cornea_diameter_mm=15.0", "[10.7, 12.6]")),
         (dict(eye_params=dict(pupil_diameter_mm=float("nan"))), _mentions("pupil_diameter_mm=nan", "[6.0, 8.0]")),
-        (dict(robot_uids="keratome_2.2mm"), _mentions("does not match blade_width_mm", "keratome_2.4mm")),
+        (dict(robot_uids="keratome_2.2mm", blade_width_mm=2.4), _mentions("does not match blade_width_mm", "keratome_2.4mm")),
+        (dict(robot_uids="panda"), _mentions("robot_uids='panda'", "keratome_2.2mm", "keratome_2.4mm")),
         (dict(render_backend="none", obs_mode="rgb"), _mentions("render_backend='none'", "obs_mode='rgb'", "'state'")),
     ],
-    ids=["stage", "control_mode", "blade_width", "render_backend", "eye_key", "eye_range", "eye_nan", "robot_uids", "no_render_rgb"],
+    ids=["stage", "control_mode", "blade_width", "render_backend", "eye_key", "eye_range", "eye_nan", "robot_uids", "not_keratome", "no_render_rgb"],
 )
 def test_bad_arguments_list_the_accepted(kwargs, pattern):
     with pytest.raises(ValueError, match=pattern):
@@ -471,6 +468,8 @@ def test_narrower_blade(make_env):
     narrow = make_env(obs_mode="state", blade_width_mm=2.2).unwrapped
     default = make_env(obs_mode="state").unwrapped
     assert narrow.agent.uid == "keratome_2.2mm" and default.agent.uid == "keratome"
+    by_uid = make_env(obs_mode="state", robot_uids="keratome_2.4mm").unwrapped  # as other ManiSkill tasks select robots
+    assert by_uid.agent.blade.width_m == pytest.approx(2.4e-3)
     assert narrow.agent.blade.width_m == pytest.approx(2.2e-3)
     assert default.agent.blade.width_m == pytest.approx(2.75e-3)
     # The sharp edges span the blade's width (tool frame: shoulders at +-width/2 along y).

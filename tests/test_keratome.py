@@ -7,6 +7,8 @@ import xml.etree.ElementTree as ET
 import gymnasium as gym
 import numpy as np
 import pytest
+
+from mani_skill_cataract.anatomy import EyeParams, build_geometry
 import torch
 import trimesh
 
@@ -291,7 +293,8 @@ def test_rest_keyframe_is_above_the_apex_blade_horizontal(env):
     kf = Keratome.keyframes["rest"]
     _reset(env, "pd_ee_delta_pose", qpos=kf.qpos)
     p, r = _tcp(env)
-    assert abs(p[2] - (0.0125 + 0.008)) < 1e-6 and np.allclose(p[:2], 0)
+    apex_z = float(build_geometry(EyeParams()).apex_z[0])
+    assert abs(p[2] - (apex_z + 0.008)) < 1e-6 and np.allclose(p[:2], 0)
     np.testing.assert_allclose(r, np.eye(3), atol=1e-6)
 
 

@@ -18,11 +18,11 @@ Construction, in the (r, z) half plane (r = distance from the optical axis):
   the cornea's edge to the sclera's;
 - sclera: the rest of the globe's shell, thickness ``t_s(alpha)`` in the polar angle, from the limbal value
   through the equatorial one to the posterior one;
-- iris: a flat annulus whose back rests on the lens at the pupil margin; lens: two spherical caps
+- iris: a shallow cone (just steep enough for its root to clear the angle under the limbus) whose back
+  rests on the lens at the pupil margin; lens: two spherical caps
   (the posterior radius follows from thickness and diameter) with a capsule shell; aqueous above the
   lens equator plane, vitreous below; the optic nerve a cylinder leaving the back of the globe, tilted
   nasally (toward -x);
-  the iris is a shallow cone so that its root clears the angle under the limbus;
 - vessels: tubes on the scleral surface (limbal arcade, episcleral arteries and veins) from a seeded layout.
 """
 from __future__ import annotations

@@ -80,6 +80,9 @@ APPEARANCE = {
     "artery": dict(base_color=(0.75, 0.06, 0.06, 1.0), roughness=0.4, metallic=0.0, texture=None),
     "vein": dict(base_color=(0.45, 0.04, 0.08, 1.0), roughness=0.4, metallic=0.0, texture=None),
 }
+# The whole anterior corneal surface as faint glass, drawn only for the human view (its "default" shader blends).
+GLASS_APPEARANCE = dict(base_color=(0.85, 0.92, 1.0, 0.12), roughness=0.03, metallic=0.0, texture=None)
+
 # Which mesh each drawn part uses (the vessels are drawn with their tissue tubes).
 RENDER_MESH = {part: f"render/{part}" for part in ("cornea", "limbus", "sclera", "iris", "lens")}
 RENDER_MESH.update(artery="tissue/artery", vein="tissue/vein")
@@ -331,6 +334,8 @@ def render_profiles(geo: EyeGeometry, detail: Detail) -> dict[str, list[tuple[np
     band = np.stack([band_r, z_ca + np.sqrt(R_a**2 - band_r**2)], 1)
     reflex_r = np.linspace(0.0, REFLEX_RADIUS_MM * MM, 3)
     reflex = np.stack([reflex_r, z_ca + np.sqrt(R_a**2 - reflex_r**2) + 2e-6], 1)
+    glass_r = np.linspace(0.0, r_l, 4 * n + 1)
+    glass = np.stack([glass_r, z_ca + np.sqrt(R_a**2 - glass_r**2) + 1e-6], 1)
     rr = np.linspace(r_l, r_l + w, n + 1)
     limbus = np.stack([rr, np.sqrt(R_g**2 - rr**2)], 1)
     a = np.linspace(math.asin((r_l + w) / R_g), math.acos(DRAPE_HEIGHT_M / R_g) + 0.05, 2 * n + 1)
@@ -350,6 +355,7 @@ def render_profiles(geo: EyeGeometry, detail: Detail) -> dict[str, list[tuple[np
         "sclera": [(sclera, (a - a[0]) / (math.pi - a[0]), False)],
         "iris": [(iris_top, v(iris_top, r_p, r_i), False), (iris_rim, np.zeros(2), True)],
         "lens": [(lens, np.zeros(len(lens)), False)],
+        "cornea_glass": [(glass, np.zeros(len(glass)), False)],
     }
 
 
@@ -407,9 +413,7 @@ def build_meshes(params: EyeParams, stage: str) -> dict[str, trimesh.Trimesh]:
             if is_vein != (kind == "vein"):
                 continue
             path = pts[:: d.tube_stride]
-            if closed and not np.allclose(path[-1], pts[-1]):
-                path = np.concatenate([path, pts[-1:]])
-            elif not closed and not np.allclose(path[-1], pts[-1]):
+            if not np.allclose(path[-1], pts[-1]):  # keep the path's end (a closed loop's end is its start)
                 path = np.concatenate([path, pts[-1:]])
             parts.append(tube(path, radius, d.tube_sides, closed))
         mesh = trimesh.util.concatenate(parts)

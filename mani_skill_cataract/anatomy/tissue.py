@@ -5,7 +5,7 @@ import enum
 
 import torch
 
-from mani_skill_cataract.anatomy.geometry import EyeGeometry
+from mani_skill_cataract.anatomy.geometry import MM, VEIN_RADIUS_MM, VESSEL_RISE, EyeGeometry
 
 
 class Tissue(enum.IntEnum):
@@ -31,7 +31,7 @@ class Tissue(enum.IntEnum):
 CORNEA_LAYERS = (Tissue.CORNEA_EPITHELIUM, Tissue.CORNEA_BOWMAN, Tissue.CORNEA_STROMA, Tissue.CORNEA_ENDOTHELIUM)
 
 # Points further than this from the globe's surface cannot be inside a vessel (largest radius + rise).
-_VESSEL_BAND_M = 0.15e-3
+_VESSEL_BAND_M = VEIN_RADIUS_MM * (1 + VESSEL_RISE) * MM * 1.05
 _VESSEL_CHUNK = 8192
 
 
@@ -72,7 +72,7 @@ def tissue_at(geo: EyeGeometry, points: torch.Tensor) -> torch.Tensor:
 
     alpha = torch.atan2(r, z)
     sclera_shell = inside & (b(geo.R_g) - dist_o <= geo.sclera_thickness(alpha))
-    sclera = sclera_shell & ~cornea_zone & ~(inside & (z > 0) & (r <= b(geo.r_l + geo.w_l)))
+    sclera = sclera_shell & ~((z > 0) & (r <= b(geo.r_l + geo.w_l)))
 
     interior = inside & ~cornea & ~limbus & ~sclera
     labels[interior & (z >= b(geo.z_le))] = Tissue.AQUEOUS

@@ -20,7 +20,7 @@ Keyword arguments (beyond ManiSkill's):
   every episode. Meshes of eyes other than the default are generated once and cached.
 
 Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternion of the blade tip) and
-``edge_to_eye_distance`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
+``edge_to_eye_distance_m`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
 negative once the edge is in tissue; the paper's proximity input).
 
 Only reward mode ``"none"`` exists until the task's semantics (reward, success, failure) are defined.
@@ -40,10 +40,10 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
-from mani_skill_cataract.agents.keratome import Keratome, keratome_uid_for_width
+from mani_skill_cataract.agents.keratome import CONTROL_MODES, Keratome, keratome_uid_for_width, keratome_width_for_uid
 from mani_skill_cataract.anatomy import Eye, EyeParams
 from mani_skill_cataract.anatomy.eye import mesh_dir
-from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, RENDER_MESH, RENDERED_PARTS, STAGES
+from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS_APPEARANCE, RENDER_MESH, RENDERED_PARTS, STAGES
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
 
@@ -79,7 +79,7 @@ class CataractIncisionEnv(BaseEnv):
         self,
         *args,
         stage: str = "high_poly",
-        blade_width_mm: float = 2.75,
+        blade_width_mm: float | None = None,
         eye_params: dict[str, Any] | None = None,
         randomize_anatomy: bool = False,
         robot_uids: str | None = None,
@@ -91,21 +91,27 @@ class CataractIncisionEnv(BaseEnv):
         if stage not in STAGES:
             raise ValueError(f"stage={stage!r} is not accepted; use one of {list(STAGES)}")
         self.stage = stage
-        uid = keratome_uid_for_width(blade_width_mm)
-        if robot_uids is not None and robot_uids != uid:
-            raise ValueError(
-                f"robot_uids={robot_uids!r} does not match blade_width_mm={blade_width_mm}; pass blade_width_mm "
-                f"(accepted robot_uids: {self.SUPPORTED_ROBOTS})"
-            )
+        # The blade is chosen by width or, as in other ManiSkill tasks, by robot uid; both must agree.
+        if robot_uids is None:
+            uid = keratome_uid_for_width(2.75 if blade_width_mm is None else blade_width_mm)
+        else:
+            uid = robot_uids
+            width = keratome_width_for_uid(uid)
+            if blade_width_mm is not None and keratome_uid_for_width(blade_width_mm) != uid:
+                raise ValueError(
+                    f"robot_uids={robot_uids!r} ({width} mm) does not match blade_width_mm={blade_width_mm}; "
+                    f"pass one of them (accepted robot_uids: {self.SUPPORTED_ROBOTS})"
+                )
         control_mode = control_mode or STAGE_CONTROL_MODE[stage]
-        accepted = ("pd_joint_pos", "pd_joint_delta_pos", "pd_ee_delta_pos", "pd_ee_delta_pose", "affine")
-        if control_mode not in accepted:
-            raise ValueError(f"control_mode={control_mode!r} is not accepted; use one of {list(accepted)}")
+        if control_mode not in CONTROL_MODES:
+            raise ValueError(f"control_mode={control_mode!r} is not accepted; use one of {list(CONTROL_MODES)}")
         self.eye_overrides = dict(eye_params or {})
         self.default_eye_params = EyeParams.from_overrides(self.eye_overrides)
         self.randomize_anatomy = bool(randomize_anatomy)
         if reconfiguration_freq is None and self.randomize_anatomy:
-            reconfiguration_freq = 1
+            # A new eye every episode for a single env. Parallel envs auto-reset a few sub-scenes at a time,
+            # and ManiSkill cannot rebuild part of a scene: there the eyes change on reset(options=dict(reconfigure=True)).
+            reconfiguration_freq = 1 if kwargs.get("num_envs", args[0] if args else 1) == 1 else 0
         self.eye: Eye | None = None
         # Cameras aim a little below the apex, at the limbus's height, so cornea and limbus sit mid-frame.
         self._view_target = np.array([0.0, 0.0, float(Eye([self.default_eye_params]).apex_m[0, 2]) - 1.5e-3])
@@ -156,7 +162,7 @@ class CataractIncisionEnv(BaseEnv):
 
     @property
     def _default_human_render_camera_configs(self):
-        # The default shader blends alpha, so the cornea renders as glass for people watching.
+        # The default shader blends alpha: with render_mode set, a glassy corneal surface shows to people.
         return CameraConfig("render_camera", self._camera_pose("human"), 512, 512, CAMERA_FOV_RAD, 0.005, 0.5, shader_pack="default")
 
     # ---------------------------------------------------------------------------------------------- scene
@@ -188,6 +194,16 @@ class CataractIncisionEnv(BaseEnv):
                 actors = [self._build_part(part, mesh_dir(p, self.stage), materials[part], i) for i, p in enumerate(params)]
                 self.eye_parts[part] = Actor.merge(actors, name=part)
         self.drape = self._build_drape()
+        if self.render_mode is not None and not self.gpu_sim_enabled:
+            # Hidden from the sensors (their shader cannot blend); shown to people. On the GPU, ManiSkill hides
+            # actors by moving them (with GPU round trips every capture), so the human view matches the sensors there.
+            glass = sapien.render.RenderMaterial(
+                base_color=list(GLASS_APPEARANCE["base_color"]), roughness=GLASS_APPEARANCE["roughness"], metallic=0.0
+            )
+            builder = self.scene.create_actor_builder()
+            builder.add_visual_from_file(str(mesh_dir(params[0], self.stage) / "render" / "cornea_glass.glb"), material=glass)
+            builder.initial_pose = sapien.Pose()
+            self._hidden_objects.append(builder.build_kinematic(name="cornea_glass"))  # hide_visual needs a body
 
     def _materials(self) -> dict[str, sapien.render.RenderMaterial]:
         out = {}
@@ -266,12 +282,12 @@ class CataractIncisionEnv(BaseEnv):
         self.agent.reset(qpos)
 
     def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose, edge_to_eye_distance=self.edge_to_eye_distance()[:, None])
+        return dict(tcp_pose=self.agent.tcp_pose.raw_pose, edge_to_eye_distance_m=self.edge_to_eye_distance()[:, None])
 
     def edge_to_eye_distance(self) -> torch.Tensor:
         """(B,) signed distance (m) from the blade's sharp edge to the eye's outer surface."""
         pts = self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE)
-        return self.eye.surface_distance_m(pts).min(dim=1).values.to(torch.float32)
+        return self.eye.surface_distance_m(pts).min(dim=1).values
 
     def evaluate(self) -> dict:
         return dict()

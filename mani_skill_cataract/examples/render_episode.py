@@ -108,7 +108,7 @@ def render_stage(args: Args, stage: str) -> list[Path]:
         imageio.mimwrite(path, frames, fps=20, macro_block_size=8)
         written.append(path)
     tip = env.unwrapped.agent.tcp_pose.p[0].cpu().numpy() * 1e3
-    dist = float(obs["extra"]["edge_to_eye_distance"][0, 0]) * 1e3 if "extra" in obs else float("nan")
+    dist = float(obs["extra"]["edge_to_eye_distance_m"][0, 0]) * 1e3 if "extra" in obs else float("nan")
     print(f"[{stage}] tip at ({tip[0]:.2f}, {tip[1]:.2f}, {tip[2]:.2f}) mm, sharp edge {dist:.2f} mm from the eye")
     env.close()
     return written

@@ -2,11 +2,13 @@
 from mani_skill_cataract.agents.keratome.blade import BLADE_WIDTHS_MM, DEFAULT_BLADE_WIDTH_MM, BladeGeometry, Capsule
 from mani_skill_cataract.agents.keratome.controllers import install_replay_conversion_fix
 from mani_skill_cataract.agents.keratome.keratome import (
+    CONTROL_MODES,
     KERATOME_UIDS,
     Keratome,
     Keratome22,
     Keratome24,
     keratome_uid_for_width,
+    keratome_width_for_uid,
 )
 from mani_skill_cataract.agents.keratome.assets import (
     JOINT_NAMES,

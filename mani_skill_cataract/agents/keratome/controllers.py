@@ -134,7 +134,6 @@ class _FloatingChainIK:
             raise NotImplementedError(f"keratome EE controllers support root-frame control only, got {cfg.frame}")
         if len(self.joints) != 6:
             raise ValueError("keratome EE controllers drive the 6 chain joints x, y, z, yaw, pitch, roll in order")
-        self.initial_qpos = None
         self.ee_link = self.articulation.links_map[cfg.ee_link]
         if cfg.root_link_name is not None:
             self.root_link = self.articulation.links_map[cfg.root_link_name]
@@ -149,8 +148,6 @@ class _FloatingChainIK:
 
     def set_action(self, action: Array):
         action = self._preprocess_action(action)
-        if not torch.isfinite(action).all():
-            raise ValueError("keratome controller received a non-finite action")
         self._step = 0
         self._start_qpos = self.qpos
         prev = self._target_pose if self.config.use_target else self.ee_pose_at_base
@@ -207,18 +204,20 @@ class KeratomeAffineController(KeratomeEEPoseController):
 
     config: "KeratomeAffineControllerConfig"
 
+    def _pos_limit(self, device) -> torch.Tensor:
+        if getattr(self, "_pos_limit_t", None) is None or self._pos_limit_t.device != device:
+            self._pos_limit_t = torch.tensor(np.broadcast_to(self.config.pos_upper, 3).copy(), dtype=torch.float64, device=device)
+        return self._pos_limit_t
+
     def _initialize_action_space(self):
         # Entries of a rotation matrix and of the normalised translation both lie in [-1, 1].
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(12,), dtype=np.float32)
 
     def _clip_and_scale_action(self, action):
-        if not torch.isfinite(action).all():
-            raise ValueError("keratome affine controller received a non-finite action")
         m = action.reshape(-1, 3, 4).to(torch.float64)
         rot = project_to_rotation(m[:, :, :3])
         rotvec = clip_rotation_vector(matrix_to_axis_angle(rot), float(np.max(self.config.rot_upper)))
-        pos_limit = torch.tensor(np.broadcast_to(self.config.pos_upper, 3).copy(), dtype=torch.float64, device=m.device)
-        pos = torch.clip(m[:, :, 3], -1.0, 1.0) * pos_limit
+        pos = torch.clip(m[:, :, 3], -1.0, 1.0) * self._pos_limit(m.device)
         return torch.hstack([pos, rotvec]).to(action.dtype)
 
 

@@ -51,9 +51,12 @@ from mani_skill_cataract.agents.keratome.controllers import (
     KeratomeEEPosControllerConfig,
     KeratomeEEPoseControllerConfig,
 )
+from mani_skill_cataract.anatomy import EyeParams, build_geometry
 from mani_skill_cataract.paths import KERATOME_ASSET_DIR
 
-CORNEAL_APEX_Z_M = 0.0125  # the eye's corneal apex above the globe centre (world origin), for the rest pose
+CONTROL_MODES: tuple[str, ...] = ("pd_ee_delta_pose", "pd_ee_delta_pos", "affine", "pd_joint_delta_pos", "pd_joint_pos")
+"""The keratome's control modes; the first is ManiSkill's default."""
+CORNEAL_APEX_Z_M = float(build_geometry(EyeParams()).apex_z[0])  # the default eye's apex, for the rest pose
 REST_HEIGHT_ABOVE_APEX_M = 0.008
 
 
@@ -118,14 +121,15 @@ class Keratome(BaseAgent):
         pd_joint_pos = PDJointPosControllerConfig(
             names, lower=list(JOINT_LOWER), upper=list(JOINT_UPPER), normalize_action=False, **gains
         )
-        # The first key is ManiSkill's default control mode.
-        return dict(
+        configs = dict(
             pd_ee_delta_pose=dict(arm=pd_ee_delta_pose),
             pd_ee_delta_pos=dict(arm=pd_ee_delta_pos),
             affine=dict(arm=affine),
             pd_joint_delta_pos=dict(arm=pd_joint_delta_pos),
             pd_joint_pos=dict(arm=pd_joint_pos),
         )
+        assert tuple(configs) == CONTROL_MODES
+        return configs
 
     def _after_loading_articulation(self):
         # The hand holds the tool: gravity on its (nominal) masses would bias the drives. ManiSkill also does
@@ -140,6 +144,7 @@ class Keratome(BaseAgent):
         self.blade_link = links[BLADE_LINK_NAME]
         self.shaft_link = links[SHAFT_LINK_NAME]
         self.handle_link = links[HANDLE_LINK_NAME]
+        self._sharp_points_local: dict[int, torch.Tensor] = {}
 
     @property
     def tcp_pose(self) -> Pose:
@@ -152,13 +157,13 @@ class Keratome(BaseAgent):
 
     def sharp_edge_points_world(self, n_per_edge: int) -> torch.Tensor:
         """(num_envs, 2 * n_per_edge - 1, 3) world positions of points along the sharp edges (tip first)."""
-        pts = torch.as_tensor(self.blade.sharp_edge_points(n_per_edge), dtype=torch.float32, device=self.device)
+        pts = self._sharp_points_local.get(n_per_edge)
+        if pts is None:  # once per sampling: no host-to-device copy every step
+            pts = torch.as_tensor(self.blade.sharp_edge_points(n_per_edge), dtype=torch.float32, device=self.device)
+            self._sharp_points_local[n_per_edge] = pts
         pose = self.tcp.pose
         rot = quaternion_to_matrix(pose.q)
         return pose.p[:, None, :] + pts[None] @ rot.transpose(1, 2)
-
-    def is_static(self, threshold: float = 0.2):
-        return torch.max(torch.abs(self.robot.get_qvel()), dim=1)[0] <= threshold
 
 
 @register_agent()
@@ -177,6 +182,14 @@ class Keratome22(Keratome):
 
 KERATOME_UIDS: dict[float, str] = {2.75: "keratome", 2.4: "keratome_2.4mm", 2.2: "keratome_2.2mm"}
 assert set(KERATOME_UIDS) == set(BLADE_WIDTHS_MM)
+
+
+def keratome_width_for_uid(uid: str) -> float:
+    """The blade width (mm) of a registered keratome uid; ValueError listing the accepted uids otherwise."""
+    for width, known in KERATOME_UIDS.items():
+        if known == uid:
+            return width
+    raise ValueError(f"robot_uids={uid!r} is not a keratome; accepted: {sorted(KERATOME_UIDS.values())}")
 
 
 def keratome_uid_for_width(width_mm: float) -> str:
