@@ -8,6 +8,7 @@ once.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import torch
 
@@ -42,7 +43,13 @@ def select_render_backend(render_backend: str | None) -> str:
         raise ValueError(f"render_backend={render_backend!r} is not accepted; use one of 'gpu', 'cpu', 'none'")
     name = render_backend.lower()
     if name in GPU_ALIASES:
-        chosen = "gpu" if torch.cuda.is_available() else "cpu"
+        if torch.cuda.is_available():
+            try:
+                _check_can_render("cuda")
+                return "gpu"
+            except RenderDeviceError as exc:  # e.g. a container with CUDA but no NVIDIA Vulkan driver
+                warnings.warn(f"CUDA is present but cannot render ({exc}); rendering through software Vulkan instead")
+        chosen = "cpu"
     elif name in CPU_ALIASES:
         chosen = "cpu"
     elif name.startswith("cuda:") and name[5:].isdigit():

@@ -351,6 +351,35 @@ def test_control_mode_moves_plus_x(make_env, mode):
     assert abs(abs((u.agent.tcp_pose.q * q0).sum().item()) - 1) < 1e-6
 
 
+@pytest.mark.parametrize("mode", ["pd_ee_delta_pose", "affine"])
+def test_positive_command_turns_the_tool_positively_about_each_world_axis(make_env, mode):
+    """Through the task's own sim and controller config: +1 about world axis k turns the tool +2 deg about k."""
+    from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix, matrix_to_axis_angle, quaternion_to_matrix
+
+    env = make_env(obs_mode="state", control_mode=mode)
+    u = env.unwrapped
+    limit = u.agent.MAX_STEP_ROTATION_RAD
+    for axis in range(3):
+        env.reset(seed=5)
+        p0, r0 = u.agent.tcp_pose.p.clone(), quaternion_to_matrix(u.agent.tcp_pose.q)[0]
+        if mode == "affine":
+            rotvec = torch.zeros(3)
+            rotvec[axis] = limit
+            a = torch.zeros(3, 4)
+            a[:, :3] = axis_angle_to_matrix(rotvec)
+            action = a.numpy().ravel()
+        else:
+            action = np.zeros(6, dtype=np.float32)
+            action[3 + axis] = 1.0
+        env.step(action)
+        r1 = quaternion_to_matrix(u.agent.tcp_pose.q)[0]
+        turned = matrix_to_axis_angle((r1 @ r0.T)[None])[0]  # world-frame rotation of this step
+        expected = torch.zeros(3)
+        expected[axis] = limit
+        assert torch.allclose(turned, expected, atol=0.1 * limit), (axis, turned)
+        assert (u.agent.tcp_pose.p - p0).abs().max().item() < 1e-6  # about the tip
+
+
 def test_affine_identity_holds_still(make_env):
     env = make_env(obs_mode="state", control_mode="affine")
     u = env.unwrapped

@@ -12,7 +12,7 @@ from typing import Sequence
 import torch
 
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
-from mani_skill_cataract.anatomy.meshes import build_meshes, write_meshes
+from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.tissue import tissue_at
 from mani_skill_cataract.paths import EYE_ASSET_DIR
@@ -62,8 +62,9 @@ class Eye:
 def mesh_dir(params: EyeParams, stage: str, cache_dir: Path | None = None) -> Path:
     """Folder holding the meshes of ``params`` at ``stage``.
 
-    The default eye's meshes ship in ``assets/``; any other eye's are generated once and cached (under
-    ``$MANI_SKILL_CATARACT_CACHE`` or ``~/.cache/mani_skill_cataract``), keyed by its dimensions.
+    The default eye's meshes ship in ``assets/``; any other eye's drawn meshes (tens of kB) are generated once
+    and cached (under ``$MANI_SKILL_CATARACT_CACHE`` or ``~/.cache/mani_skill_cataract``), keyed by its
+    dimensions.
     """
     if params == EyeParams():
         return EYE_ASSET_DIR / stage
@@ -74,7 +75,8 @@ def mesh_dir(params: EyeParams, stage: str, cache_dir: Path | None = None) -> Pa
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=out.parent))
-    write_meshes(build_meshes(params, stage), tmp)
+    drawn = set(RENDER_MESH.values()) | {"render/cornea_glass"}  # what the env loads; tissue solids stay out
+    write_meshes({k: m for k, m in build_meshes(params, stage).items() if k in drawn}, tmp)
     (tmp / "params.json").write_text(json.dumps(params.to_dict(), sort_keys=True))
     try:
         os.replace(tmp, out)
