@@ -110,18 +110,28 @@ def tissue_at(geo: EyeGeometry, points: torch.Tensor) -> torch.Tensor:
 def _label_vessels(geo: EyeGeometry, p: torch.Tensor, dist_o: torch.Tensor, labels: torch.Tensor) -> None:
     near = (dist_o - geo.R_g[:, None]).abs() <= _VESSEL_BAND_M
     env_idx, pt_idx = torch.nonzero(near, as_tuple=True)
+    seg_a, seg_b = geo.seg_a.to(p.dtype), geo.seg_b.to(p.dtype)
+    radius = geo.seg_radius.to(p.dtype)
+    seg_lo = torch.minimum(seg_a, seg_b) - radius[..., None]
+    seg_hi = torch.maximum(seg_a, seg_b) + radius[..., None]
     for start in range(0, env_idx.numel(), _VESSEL_CHUNK):
         e = env_idx[start : start + _VESSEL_CHUNK]
         n = pt_idx[start : start + _VESSEL_CHUNK]
-        q = p[e, n][:, None, :]  # (K, 1, 3)
-        a, bb = geo.seg_a[e].to(p.dtype), geo.seg_b[e].to(p.dtype)  # (K, M, 3)
+        q = p[e, n]
+        # Only segments whose bounding boxes meet the chunk's: points arrive in spatially coherent runs.
+        envs = torch.unique(e)
+        lo, hi = q.amin(0), q.amax(0)
+        cand = ((seg_lo[envs] <= hi) & (seg_hi[envs] >= lo)).all(-1).any(0)
+        if not bool(cand.any()):
+            continue
+        a, bb = seg_a[e][:, cand], seg_b[e][:, cand]  # (K, M', 3)
         ab = bb - a
-        t = torch.clamp(((q - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-20), 0.0, 1.0)
-        d = torch.linalg.norm(q - (a + t[..., None] * ab), dim=-1) - geo.seg_radius[e].to(p.dtype)
+        t = torch.clamp(((q[:, None] - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-20), 0.0, 1.0)
+        d = torch.linalg.norm(q[:, None] - (a + t[..., None] * ab), dim=-1) - radius[e][:, cand]
         dmin, which = d.min(dim=1)
         hit = dmin <= 0
         if hit.any():
-            vein = geo.seg_is_vein[e[hit], which[hit]]
+            vein = geo.seg_is_vein[e[hit]][:, cand][torch.arange(int(hit.sum()), device=p.device), which[hit]]
             labels[e[hit], n[hit]] = torch.where(
                 vein, torch.tensor(int(Tissue.VEIN), dtype=torch.uint8, device=p.device),
                 torch.tensor(int(Tissue.ARTERY), dtype=torch.uint8, device=p.device),

@@ -1,0 +1,180 @@
+"""The voxel tissue model: grid storage and lookup, sharp-edge cutting, blunt stress and tearing."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mani_skill_cataract.agents.keratome.blade import BladeGeometry
+from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
+from mani_skill_cataract.tissue.grid import STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
+from mani_skill_cataract.tissue.model import TissueModel
+
+MM = 1e-3
+BLADE = BladeGeometry.from_width_mm(2.75)
+IDENTITY = [1.0, 0.0, 0.0, 0.0]
+
+
+def slab_grid(h: float, label: Tissue = Tissue.CORNEA_STROMA) -> VoxelGrid:
+    """A slab x in [0, 3] mm, |y| <= 2 mm, |z| <= 0.5 mm of one tissue, in a box with air around it."""
+    lo = torch.tensor([-1.0, -2.5, -0.6]) * MM
+    shape = tuple(int(round(v / h)) for v in (4.0 * MM, 5.0 * MM, 1.2 * MM))
+
+    def labels(p):
+        inside = (p[:, 0] >= 0) & (p[:, 0] <= 3 * MM) & (p[:, 1].abs() <= 2 * MM) & (p[:, 2].abs() <= 0.5 * MM)
+        return torch.where(inside, int(label), int(Tissue.AIR)).to(torch.uint8)
+
+    def candidates(x, y):
+        return torch.tensor([[-0.6 * MM, 0.6 * MM]], dtype=torch.float64).expand(len(x), 1, 2)
+
+    return VoxelGrid.from_columns(h, lo, shape, labels, candidates)
+
+
+def layer_centre_z(grid: VoxelGrid, z: float) -> float:
+    h, z0 = grid.voxel_size_m, float(grid.origin_m[2])
+    return z0 + (math.floor((z - z0) / h) + 0.5) * h
+
+
+def pose(x, y, z, q=IDENTITY):
+    return torch.tensor([[x, y, z, *q]], dtype=torch.float64)
+
+
+def plunge(model: TissueModel, z: float, x0: float, x1: float, step_m: float) -> None:
+    """Drive the flat, level blade tip first along +x from x0 to x1 in steps of step_m."""
+    n = int(round((x1 - x0) / step_m))
+    for i in range(n):
+        model.step(pose(x0 + i * (x1 - x0) / n, 0, z), pose(x0 + (i + 1) * (x1 - x0) / n, 0, z))
+
+
+# ------------------------------------------------------------------------------------------- the grid
+def test_voxel_size_is_validated_with_the_accepted_range():
+    for bad in (0.0, -1e-4, float("nan"), 1e-3, "fine"):
+        with pytest.raises(ValueError, match=r"voxel_size_m=.* is not accepted; use a size in \[5e-06, 0\.0002\] m"):
+            check_voxel_size(bad)
+    with pytest.raises(ValueError, match=r"too fine: .* MB per environment, over the 64 MB bound; use voxel_size_m >= "):
+        VoxelGrid.for_eye(EyeParams(), 0.005e-3)
+
+
+def test_the_reference_papers_resolution_fits_the_memory_bound():
+    """0.01 mm passes the bound check (the full build takes minutes, so this checks the estimate the build uses)."""
+    from mani_skill_cataract.tissue.grid import _estimate_voxels
+
+    g = build_geometry(EyeParams(), dtype=torch.float64)
+    r_box = float(g.r_l[0] + g.w_l[0]) + 1e-3
+    coarse = VoxelGrid.for_eye(EyeParams(), 0.1e-3)
+    # The estimate tracks the real count at a coarse size ...
+    assert _estimate_voxels(g, r_box, 0.1e-3) == pytest.approx(coarse.num_voxels, rel=0.25)
+    # ... and at 0.01 mm one bit per voxel stays under 64 MB per environment.
+    assert _estimate_voxels(g, r_box, 0.01e-3) / 8 < STATE_BYTES_LIMIT
+
+
+@pytest.fixture(scope="module")
+def eye_grid():
+    return VoxelGrid.for_eye(EyeParams(), 0.1e-3)
+
+
+def test_eye_grid_labels_match_the_label_function(eye_grid):
+    g = build_geometry(EyeParams(), dtype=torch.float64)
+    ids = torch.randint(0, eye_grid.num_voxels, (20_000,), generator=torch.Generator().manual_seed(0))
+    centres = eye_grid.centers(ids)
+    assert torch.equal(eye_grid.lookup(centres), ids)
+    assert torch.equal(eye_grid.labels(ids), tissue_at(g, centres))
+    stored = set(eye_grid.run_label.unique().tolist())
+    for t in (Tissue.CORNEA_EPITHELIUM, Tissue.CORNEA_STROMA, Tissue.CORNEA_ENDOTHELIUM, Tissue.LIMBUS,
+              Tissue.SCLERA, Tissue.IRIS, Tissue.LENS, Tissue.VEIN, Tissue.ARTERY):
+        assert int(t) in stored, t.name
+    assert not stored & {int(Tissue.AIR), int(Tissue.AQUEOUS), int(Tissue.VITREOUS)}
+
+
+def test_eye_grid_holds_every_solid_voxel_of_the_front_of_the_eye(eye_grid):
+    g = build_geometry(EyeParams(), dtype=torch.float64)
+    # Random points in the reachable region: solid tissue there must be in the grid, nothing else.
+    n = 50_000
+    gen = torch.Generator().manual_seed(1)
+    r = 7.0 * MM * torch.sqrt(torch.rand(n, generator=gen, dtype=torch.float64))
+    phi = 2 * math.pi * torch.rand(n, generator=gen, dtype=torch.float64)
+    z = 8.7 * MM + 3.9 * MM * torch.rand(n, generator=gen, dtype=torch.float64)
+    pts = torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
+    centres_ids = eye_grid.lookup(pts)
+    # Compare at voxel centres: the grid is exact there.
+    h = eye_grid.voxel_size_m
+    centres = eye_grid.origin_m + (torch.floor((pts - eye_grid.origin_m) / h) + 0.5) * h
+    labels = tissue_at(g, centres)
+    solid = ~torch.isin(labels, torch.tensor([int(Tissue.AIR), int(Tissue.AQUEOUS), int(Tissue.VITREOUS)], dtype=torch.uint8))
+    assert torch.equal(centres_ids >= 0, solid)
+
+
+# ------------------------------------------------------------------------------------------- cutting
+@pytest.mark.parametrize("h_mm", [0.05, 0.02])
+def test_a_straight_plunge_removes_the_blades_footprint(h_mm):
+    """Tip first into a slab: the front edges sweep the part of the blade's plane inside the slab, one voxel thick.
+
+    With the tip 2 mm into the slab the footprint is the triangle ahead of the shoulders, |y| <= (2 mm - x)
+    tan(28 deg), of area 2 tan(28 deg) mm^2. Voxels along its outline may or may not be counted: the count lies
+    within (outline length / voxel size) of area / voxel area.
+    """
+    h = h_mm * MM
+    grid = slab_grid(h)
+    model = TissueModel(grid, BLADE, 1)
+    plunge(model, layer_centre_z(grid, 0.0), -0.5 * MM, 2.0 * MM, 0.05 * MM)
+    half = math.tan(BLADE.tip_half_angle_rad)
+    area = 2 * half * 2.0 * 2.0 / 2 * MM**2
+    outline = (2 * 2.0 / math.cos(BLADE.tip_half_angle_rad) + 2 * 2.0 * half) * MM
+    cut = int(model.cut_count[0, Tissue.CORNEA_STROMA])
+    assert abs(cut - area / h**2) <= outline / h, (cut, area / h**2)
+    assert int(model.cut_count.sum()) == cut and int(model.torn_count.sum()) == 0
+    assert float(model.stress_m3.sum()) == 0.0  # the blade's body follows its edges through the slit
+
+
+def test_the_same_plunge_at_the_maximum_speed_leaves_no_gap():
+    grid = slab_grid(0.02 * MM)
+    slow, fast = TissueModel(grid, BLADE, 1), TissueModel(grid, BLADE, 1)
+    z = layer_centre_z(grid, 0.0)
+    plunge(slow, z, -0.5 * MM, 2.0 * MM, 0.01 * MM)
+    plunge(fast, z, -0.5 * MM, 2.0 * MM, 0.2 * MM)  # the keratome's per-step limit: 10 voxels a step
+    assert torch.equal(slow.removed, fast.removed)
+    # Every voxel on the tip's path inside the slab is gone.
+    xs = torch.arange(0.0, 2.0 * MM, 0.01 * MM, dtype=torch.float64)
+    path = torch.stack([xs, torch.zeros_like(xs), torch.full_like(xs, z)], -1)
+    ids = grid.lookup(path)
+    assert bool((ids >= 0).all()) and bool(fast.is_removed(torch.zeros_like(ids), ids).all())
+
+
+def test_a_blade_pressed_face_first_cuts_nothing_and_tears_past_the_threshold():
+    grid = slab_grid(0.05 * MM)
+    model = TissueModel(grid, BLADE, 1)
+    # Level but for a slight pitch, so the face meets the slab's top gradually as it descends.
+    pitch = 0.05
+    q = [math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0]
+    threshold = model.tear_threshold_m3[Tissue.CORNEA_STROMA].item()
+    history = []
+    z = 0.56 * MM
+    for _ in range(20):
+        model.step(pose(2.5 * MM, 0, z, q), pose(2.5 * MM, 0, z - 0.01 * MM, q))
+        z -= 0.01 * MM
+        history.append((model.stress_m3[0, Tissue.CORNEA_STROMA].item(), int(model.step_torn.sum())))
+    assert int(model.cut_count.sum()) == 0
+    assert any(0 < s <= threshold and torn == 0 for s, torn in history)  # pressing below the threshold: intact
+    first_tear = next(i for i, (_, torn) in enumerate(history) if torn > 0)
+    assert history[first_tear][0] > threshold
+    assert all(torn == 0 for _, torn in history[:first_tear])
+    assert int(model.torn_count[0, Tissue.CORNEA_STROMA]) > 0
+
+
+def test_reset_clears_only_the_given_environments():
+    grid = slab_grid(0.05 * MM)
+    model = TissueModel(grid, BLADE, 3)
+    z = layer_centre_z(grid, 0.0)
+    for i in range(10):
+        x0, x1 = (-0.5 + 0.25 * i) * MM, (-0.25 + 0.25 * i) * MM
+        before = torch.tensor([[x0, 0, z, *IDENTITY]] * 3, dtype=torch.float64)
+        after = torch.tensor([[x1, 0, z, *IDENTITY]] * 3, dtype=torch.float64)
+        model.step(before, after)
+    assert torch.equal(model.removed[0], model.removed[2]) and int(model.cut_count[1].sum()) > 0
+    removed = model.removed_ids(1)
+    assert removed.numel() == int(model.cut_count[1].sum())
+    assert bool(model.is_removed(torch.ones_like(removed), removed).all())
+    model.reset(torch.tensor([1]))
+    assert int(model.removed[1].abs().sum()) == 0 and int(model.cut_count[1].sum()) == 0
+    assert int(model.cut_count[0].sum()) > 0 and torch.equal(model.removed[0], model.removed[2])
