@@ -1,4 +1,5 @@
-"""Where the generated assets live, in a checkout and in an installed wheel alike."""
+"""Where the generated assets live (in a checkout and in an installed wheel alike), and the cache."""
+import os
 from pathlib import Path
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
@@ -16,3 +17,9 @@ def _find_asset_dir() -> Path:
 ASSET_DIR: Path = _find_asset_dir()
 EYE_ASSET_DIR: Path = ASSET_DIR / "eye"
 KERATOME_ASSET_DIR: Path = ASSET_DIR / "keratome"
+
+
+def cache_dir() -> Path:
+    """Generated data that is not shipped (meshes of other eyes, voxel grids): ``$MANI_SKILL_CATARACT_CACHE``
+    or ``~/.cache/mani_skill_cataract``."""
+    return Path(os.environ.get("MANI_SKILL_CATARACT_CACHE", Path.home() / ".cache" / "mani_skill_cataract"))

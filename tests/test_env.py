@@ -30,7 +30,7 @@ from mani_skill_cataract.envs.cataract_incision import (
 ENV_ID = "CataractIncision-v1"
 CAMERAS = ("top", "side", "corner")
 SIZE = 128
-STATE_DIM = 6 + 6 + 7 + 1  # qpos, qvel, extra/tcp_pose, extra/edge_to_eye_distance_m
+STATE_DIM = 6 + 6 + 7 + 1 + 15 + 15 + 1  # qpos, qvel, tcp_pose, edge distance, tissue removed + stress, tip depth
 STEP_M = 0.2e-3  # Keratome.MAX_STEP_TRANSLATION_M: a normalised action of 1
 # A pose whose blade tip is 2 mm above the corneal apex, 3 mm temporal, pitched tip-down: every camera sees it.
 TOOL_QPOS_ABOVE_CORNEA = (0.003, 0.0, 0.0145, 0.0, 0.4, 0.0)
@@ -193,7 +193,8 @@ def test_state_obs_is_the_flattened_state_dict(make_env):
     tree = make_env(obs_mode="state_dict")
     a, _ = flat.reset(seed=11)
     b, _ = tree.reset(seed=11)
-    parts = [b["agent"]["qpos"], b["agent"]["qvel"], b["extra"]["tcp_pose"], b["extra"]["edge_to_eye_distance_m"]]
+    parts = [b["agent"]["qpos"], b["agent"]["qvel"]] + [b["extra"][k] for k in (
+        "tcp_pose", "edge_to_eye_distance_m", "tissue_removed", "tissue_stress_m3", "tip_depth_m")]
     assert torch.allclose(a, torch.cat(parts, dim=1), atol=1e-7)
     # The extras describe the tool: tcp_pose is the blade tip's pose.
     u = tree.unwrapped

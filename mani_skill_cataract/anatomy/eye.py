@@ -15,7 +15,7 @@ from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.tissue import tissue_at
-from mani_skill_cataract.paths import EYE_ASSET_DIR
+from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir
 
 
 class Eye:
@@ -59,7 +59,7 @@ class Eye:
         return self.geometry.surface_distance(points_m.to(self.geometry.device, self.geometry.R_g.dtype))
 
 
-def mesh_dir(params: EyeParams, stage: str, cache_dir: Path | None = None) -> Path:
+def mesh_dir(params: EyeParams, stage: str, cache_root: Path | None = None) -> Path:
     """Folder holding the meshes of ``params`` at ``stage``.
 
     The default eye's meshes ship in ``assets/``; any other eye's drawn meshes (tens of kB) are generated once
@@ -68,7 +68,7 @@ def mesh_dir(params: EyeParams, stage: str, cache_dir: Path | None = None) -> Pa
     """
     if params == EyeParams():
         return EYE_ASSET_DIR / stage
-    root = cache_dir or Path(os.environ.get("MANI_SKILL_CATARACT_CACHE", Path.home() / ".cache" / "mani_skill_cataract"))
+    root = cache_root or cache_dir()
     key = hashlib.sha256(json.dumps(params.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
     out = root / "eyes" / stage / key
     if (out / "params.json").is_file():

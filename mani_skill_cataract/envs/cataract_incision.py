@@ -16,8 +16,16 @@ Keyword arguments (beyond ManiSkill's):
 - ``blade_width_mm``: 2.75 (default), 2.4 or 2.2; selects the keratome agent.
 - ``eye_params``: dict of :class:`~mani_skill_cataract.anatomy.EyeParams` fields to change from the defaults.
 - ``randomize_anatomy``: sample every dimension within its published range per sub-scene at each
-  reconfiguration (seeded by the reset seed); with it ``reconfiguration_freq`` defaults to 1, i.e. a new eye
-  every episode. Meshes of eyes other than the default are generated once and cached.
+  reconfiguration (seeded by the reset seed); with one env ``reconfiguration_freq`` defaults to 1, i.e. a new
+  eye every episode. Meshes and voxel grids of eyes other than the default are generated once and cached.
+- ``voxel_size_m``: edge of the soft tissue model's voxels (default 0.05 mm; the reference paper used 0.01 mm;
+  ``None`` switches the model off). ``tear_threshold_m3``: per-tissue overrides of the tearing thresholds.
+
+Tissue (see :mod:`mani_skill_cataract.tissue`): each step the blade's sharp edges cut the voxels they sweep and
+its blunt parts press on intact tissue, tearing it past a threshold. ``info`` holds, per tissue label (columns
+indexed by :class:`~mani_skill_cataract.anatomy.Tissue`), ``tissue_cut`` and ``tissue_torn`` (voxels, cumulative),
+``tissue_cut_step`` and ``tissue_torn_step`` (this step) and ``tissue_stress_m3`` (blade volume pressing on
+intact tissue now). The cut state is part of the env state (``get_state_dict()["tissue"]``).
 
 Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternion of the blade tip) and
 ``edge_to_eye_distance_m`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
@@ -41,11 +49,14 @@ from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
 from mani_skill_cataract.agents.keratome import CONTROL_MODES, Keratome, keratome_uid_for_width, keratome_width_for_uid
-from mani_skill_cataract.anatomy import Eye, EyeParams
+from mani_skill_cataract.anatomy import Eye, EyeParams, Tissue
 from mani_skill_cataract.anatomy.eye import mesh_dir
 from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS_APPEARANCE, RENDER_MESH, RENDERED_PARTS, STAGES
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
+from mani_skill_cataract.tissue import TissueModel, check_voxel_size
+from mani_skill_cataract.tissue.model import NUM_LABELS
+from mani_skill_cataract.tissue.store import grid_for_eye
 
 # Default control mode per stage: the low-poly stage has fewer degrees of freedom (the paper's curriculum).
 STAGE_CONTROL_MODE = {"low_poly": "pd_ee_delta_pos", "high_poly": "pd_ee_delta_pose"}
@@ -58,6 +69,7 @@ START_RADIUS_M = 8.0e-3
 START_PITCH_RAD = (math.radians(10.0), math.radians(35.0))
 START_ROLL_RAD = math.radians(10.0)
 EDGE_SAMPLES_PER_EDGE = 9
+DEFAULT_VOXEL_SIZE_M = 0.05e-3
 
 
 def _needs_rendering(obs_mode: str | None) -> bool:
@@ -82,6 +94,8 @@ class CataractIncisionEnv(BaseEnv):
         blade_width_mm: float | None = None,
         eye_params: dict[str, Any] | None = None,
         randomize_anatomy: bool = False,
+        voxel_size_m: float | None = DEFAULT_VOXEL_SIZE_M,
+        tear_threshold_m3: dict | None = None,
         robot_uids: str | None = None,
         control_mode: str | None = None,
         render_backend: str = "gpu",
@@ -113,6 +127,9 @@ class CataractIncisionEnv(BaseEnv):
             # and ManiSkill cannot rebuild part of a scene: there the eyes change on reset(options=dict(reconfigure=True)).
             reconfiguration_freq = 1 if kwargs.get("num_envs", args[0] if args else 1) == 1 else 0
         self.eye: Eye | None = None
+        self.voxel_size_m = None if voxel_size_m is None else check_voxel_size(voxel_size_m)
+        self.tear_threshold_m3 = {Tissue[k] if isinstance(k, str) else Tissue(k): float(v) for k, v in (tear_threshold_m3 or {}).items()}
+        self.tissue: TissueModel | None = None
         # Cameras aim a little below the apex, at the limbus's height, so cornea and limbus sit mid-frame.
         self._view_target = np.array([0.0, 0.0, float(Eye([self.default_eye_params]).apex_m[0, 2]) - 1.5e-3])
         render_backend = select_render_backend(render_backend)
@@ -194,6 +211,13 @@ class CataractIncisionEnv(BaseEnv):
                 actors = [self._build_part(part, mesh_dir(p, self.stage), materials[part], i) for i, p in enumerate(params)]
                 self.eye_parts[part] = Actor.merge(actors, name=part)
         self.drape = self._build_drape()
+        if self.voxel_size_m is not None:
+            if not shared:
+                raise ValueError(
+                    "randomize_anatomy with num_envs > 1 needs voxel_size_m=None: parallel envs share one voxel grid"
+                )
+            grid = grid_for_eye(params[0], self.voxel_size_m, device=self.device)
+            self.tissue = TissueModel(grid, self.agent.blade, self.num_envs, self.device, self.tear_threshold_m3)
         if self.render_mode is not None and not self.gpu_sim_enabled:
             # Hidden from the sensors (their shader cannot blend); shown to people. On the GPU, ManiSkill hides
             # actors by moving them (with GPU round trips every capture), so the human view matches the sensors there.
@@ -280,9 +304,19 @@ class CataractIncisionEnv(BaseEnv):
             dim=1,
         )
         self.agent.reset(qpos)
+        if self.tissue is not None:
+            self.tissue.reset(env_idx)
 
     def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose, edge_to_eye_distance_m=self.edge_to_eye_distance()[:, None])
+        extra = dict(tcp_pose=self.agent.tcp_pose.raw_pose, edge_to_eye_distance_m=self.edge_to_eye_distance()[:, None])
+        if self.tissue is not None and self.obs_mode_struct.use_state:
+            # A compact summary, never the grid: voxels removed and stress per tissue, and how deep the tip is.
+            extra.update(
+                tissue_removed=(self.tissue.cut_count + self.tissue.torn_count).to(torch.float32),
+                tissue_stress_m3=self.tissue.stress_m3.to(torch.float32),
+                tip_depth_m=-self.eye.surface_distance_m(self.agent.tcp_pose.p[:, None])[:, :1].to(torch.float32),
+            )
+        return extra
 
     def edge_to_eye_distance(self) -> torch.Tensor:
         """(B,) signed distance (m) from the blade's sharp edge to the eye's outer surface."""
@@ -290,7 +324,78 @@ class CataractIncisionEnv(BaseEnv):
         return self.eye.surface_distance_m(pts).min(dim=1).values
 
     def evaluate(self) -> dict:
-        return dict()
+        if self.tissue is None:
+            return dict()
+        t = self.tissue
+        return dict(
+            tissue_cut=t.cut_count.clone(), tissue_torn=t.torn_count.clone(), tissue_cut_step=t.step_cut.clone(),
+            tissue_torn_step=t.step_torn.clone(), tissue_stress_m3=t.stress_m3.to(torch.float32),
+        )
+
+    # ---------------------------------------------------------------------------------------------- tissue
+    def _before_control_step(self):
+        if self.tissue is not None:
+            self._tcp_before = self.agent.tcp_pose.raw_pose.clone()
+
+    def _after_control_step(self):
+        if self.tissue is not None:
+            if self.gpu_sim_enabled:
+                self.scene._gpu_fetch_all()  # ManiSkill fetches only after this hook
+            self.tissue.step(self._tcp_before, self.agent.tcp_pose.raw_pose)
+
+    def get_state_dict(self):
+        state = super().get_state_dict()
+        if self.tissue is not None:
+            t = self.tissue
+            # int16 halves of the bit words: exact in the float32 of get_state()'s flat vector.
+            state["tissue"] = dict(removed=t.removed.clone().view(torch.int16), cut=t.cut_count.clone(), torn=t.torn_count.clone())
+        return state
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor | None = None):
+        tissue = state.get("tissue")
+        super().set_state_dict({k: v for k, v in state.items() if k != "tissue"}, env_idx)
+        if self.tissue is None or tissue is None:
+            return
+        idx = slice(None) if env_idx is None else env_idx
+        t = self.tissue
+
+        def rows(x, dtype):
+            x = torch.as_tensor(x, device=self.device)
+            x = x[None] if x.dim() == 1 else x  # replay passes one env's state unbatched
+            return torch.round(x.to(torch.float64)).to(dtype) if x.is_floating_point() else x.to(dtype)
+
+        t.removed[idx] = rows(tissue["removed"], torch.int16).view(torch.int32)
+        t.cut_count[idx] = rows(tissue["cut"], torch.int64)
+        t.torn_count[idx] = rows(tissue["torn"], torch.int64)
+        for x in (t.step_cut, t.step_torn, t.stress_m3):
+            x[idx] = 0
+
+    def set_state(self, state, env_idx: torch.Tensor | None = None):
+        """Set the state from get_state()'s flat vector, tissue included.
+
+        ManiSkill's own version only reads actors and articulations (and fails in a scene without dynamic
+        actors, like this one); this one unflattens along the layout of the state dict itself.
+        """
+        state = torch.as_tensor(state, device=self.device)
+        state = state[None] if state.dim() == 1 else state
+        start = 0
+
+        def unflatten(template: dict) -> dict:
+            nonlocal start
+            out = {}
+            for key, value in template.items():
+                if isinstance(value, dict):
+                    out[key] = unflatten(value)
+                else:
+                    size = value.shape[-1]
+                    out[key] = state[:, start : start + size]
+                    start += size
+            return out
+
+        state_dict = unflatten(self._init_raw_state)
+        if start != state.shape[-1]:
+            raise ValueError(f"state has {state.shape[-1]} values per env; this env's state has {start}")
+        self.set_state_dict(state_dict, env_idx)
 
     def step(self, action):
         if action is not None and not isinstance(action, dict):

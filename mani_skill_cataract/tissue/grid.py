@@ -103,15 +103,18 @@ class VoxelGrid:
         """Tissue labels (uint8) of voxel ids (all >= 0)."""
         return self.run_label[self._run_of(ids)]
 
-    def centers(self, ids: torch.Tensor) -> torch.Tensor:
-        """World centres (float64, (..., 3)) of voxel ids (all >= 0)."""
+    def indices(self, ids: torch.Tensor) -> torch.Tensor:
+        """Voxel indices (i, j, k) (int64, (..., 3)) of voxel ids (all >= 0)."""
         nx, ny, nz = self.shape
         run = self._run_of(ids)
         key = self.run_key[run] + (ids - self.run_id0[run])
         k = key % nz
         col = key // nz
-        ijk = torch.stack([col // ny, col % ny, k], dim=-1).to(torch.float64)
-        return self.origin_m + (ijk + 0.5) * self.voxel_size_m
+        return torch.stack([col // ny, col % ny, k], dim=-1)
+
+    def centers(self, ids: torch.Tensor) -> torch.Tensor:
+        """World centres (float64, (..., 3)) of voxel ids (all >= 0)."""
+        return self.origin_m + (self.indices(ids).to(torch.float64) + 0.5) * self.voxel_size_m
 
     # ------------------------------------------------------------------------------------------- building
     @classmethod

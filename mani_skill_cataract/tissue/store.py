@@ -1,0 +1,35 @@
+"""Voxel grids are built once per eye and voxel size, and kept on disk (a build takes seconds to minutes)."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from mani_skill_cataract.anatomy.params import EyeParams
+from mani_skill_cataract.paths import cache_dir
+from mani_skill_cataract.tissue.grid import VoxelGrid, check_voxel_size
+
+FORMAT = 1  # bump when the grid's construction changes, so stale caches are rebuilt
+
+
+def grid_for_eye(params: EyeParams, voxel_size_m: float, device="cpu", root: Path | None = None) -> VoxelGrid:
+    """The eye's voxel grid, from the cache or built (and cached, written atomically)."""
+    h = check_voxel_size(voxel_size_m)
+    key = hashlib.sha256(json.dumps(dict(params=params.to_dict(), h=h, format=FORMAT), sort_keys=True).encode()).hexdigest()[:16]
+    path = (root or cache_dir()) / "grids" / f"{key}.pt"
+    if path.is_file():
+        d = torch.load(path, map_location="cpu", weights_only=True)
+        grid = VoxelGrid(d["h"], d["origin"], tuple(d["shape"]), d["key"], d["length"], d["label"], d["id0"])
+        return grid.to(device)
+    grid = VoxelGrid.for_eye(params, h)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f"{key}-", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    torch.save(dict(h=h, origin=grid.origin_m, shape=list(grid.shape), key=grid.run_key, length=grid.run_length,
+                    label=grid.run_label, id0=grid.run_id0), tmp)
+    os.replace(tmp, path)
+    return grid.to(device)
