@@ -56,7 +56,8 @@ from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
 from mani_skill_cataract.tissue.model import NUM_LABELS
-from mani_skill_cataract.tissue.store import grid_for_eye
+from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
+from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
 
 # Default control mode per stage: the low-poly stage has fewer degrees of freedom (the paper's curriculum).
 STAGE_CONTROL_MODE = {"low_poly": "pd_ee_delta_pos", "high_poly": "pd_ee_delta_pose"}
@@ -134,10 +135,10 @@ class CataractIncisionEnv(BaseEnv):
         self._view_target = np.array([0.0, 0.0, float(Eye([self.default_eye_params]).apex_m[0, 2]) - 1.5e-3])
         render_backend = select_render_backend(render_backend)
         obs_mode = kwargs.get("obs_mode") or (args[1] if len(args) > 1 else None)
-        if render_backend == "none" and (kwargs.get("render_mode") or _needs_rendering(obs_mode)):
+        if render_backend == "none" and _needs_rendering(obs_mode):
             raise ValueError(
-                f"render_backend='none' cannot serve obs_mode={obs_mode!r} / render_mode={kwargs.get('render_mode')!r}; "
-                "use a state obs mode ('state', 'state_dict') without render_mode, or a render backend ('gpu', 'cpu')"
+                f"render_backend='none' cannot serve obs_mode={obs_mode!r}; use a state obs mode ('state', "
+                "'state_dict'), or a render backend ('gpu', 'cpu')"
             )
         super().__init__(
             *args,
@@ -218,6 +219,8 @@ class CataractIncisionEnv(BaseEnv):
                 )
             grid = grid_for_eye(params[0], self.voxel_size_m, device=self.device)
             self.tissue = TissueModel(grid, self.agent.blade, self.num_envs, self.device, self.tear_threshold_m3)
+            if self._render_device is not None:
+                self._build_wound_tiles(params[0], grid)
         if self.render_mode is not None and not self.gpu_sim_enabled:
             # Hidden from the sensors (their shader cannot blend); shown to people. On the GPU, ManiSkill hides
             # actors by moving them (with GPU round trips every capture), so the human view matches the sensors there.
@@ -227,7 +230,60 @@ class CataractIncisionEnv(BaseEnv):
             builder = self.scene.create_actor_builder()
             builder.add_visual_from_file(str(mesh_dir(params[0], self.stage) / "render" / "cornea_glass.glb"), material=glass)
             builder.initial_pose = sapien.Pose()
-            self._hidden_objects.append(builder.build_kinematic(name="cornea_glass"))  # hide_visual needs a body
+            glass_actor = builder.build_kinematic(name="cornea_glass")  # hide_visual needs a body
+            self.scene.remove_from_state_dict_registry(glass_actor)  # a view aid, not state: same state either way
+            self._hidden_objects.append(glass_actor)
+
+    def _build_wound_tiles(self, params: EyeParams, grid) -> None:
+        """Per sub-scene, the textured tiles that show the wound (see :mod:`mani_skill_cataract.tissue.visual`)."""
+        folder = wound_tile_dir(params, grid)
+        self._wound_painter = WoundPainter(grid, self.num_envs)
+        self._wound_textures: dict[tuple[int, int, int], sapien.render.RenderTexture2D] = {}
+        self._wound_bodies: dict[tuple[int, int, int], list] = {}
+        self.wound_tiles: dict[tuple[int, int], Actor] = {}
+        blank = np.zeros((TEXELS_PER_TILE, TEXELS_PER_TILE, 4), dtype=np.uint8)
+        for ti in range(TILES):
+            for tj in range(TILES):
+                per_scene = []
+                for i in range(self.num_envs):
+                    texture = sapien.render.RenderTexture2D(blank, "R8G8B8A8Unorm", filter_mode="nearest")
+                    material = sapien.render.RenderMaterial(base_color=[1.0, 1.0, 1.0, 1.0], roughness=0.6)
+                    material.base_color_texture = texture
+                    builder = self.scene.create_actor_builder()
+                    builder.add_visual_from_file(str(folder / f"tile_{ti}_{tj}.glb"), material=material)
+                    builder.set_scene_idxs([i])
+                    builder.initial_pose = sapien.Pose()
+                    actor = builder.build_static(name=f"wound_{ti}_{tj}-{i}")
+                    self._wound_textures[(i, ti, tj)] = texture
+                    self._wound_bodies[(i, ti, tj)] = [
+                        o.find_component_by_type(sapien.render.RenderBodyComponent) for o in actor._objs
+                    ]
+                    per_scene.append(actor)
+                self.wound_tiles[(ti, tj)] = Actor.merge(per_scene, name=f"wound_{ti}_{tj}")
+        for key in self._wound_bodies:
+            self._show_tile(key, False)
+
+    def _show_tile(self, key: tuple[int, int, int], visible: bool) -> None:
+        # On the CPU renderer an empty tile is not drawn at all; the GPU draws every tile (its alpha hides it).
+        if not self.gpu_sim_enabled:
+            for body in self._wound_bodies[key]:
+                body.visibility = 1.0 if visible else 0.0
+
+    def _refresh_wound(self, env: int, tiles) -> None:
+        for ti, tj in tiles:
+            image = self._wound_painter.images[env, ti, tj]
+            self._wound_textures[(env, ti, tj)].upload(np.ascontiguousarray(image))
+            self._show_tile((env, ti, tj), bool(image[..., 3].any()))
+
+    def _repaint_wound(self, envs) -> None:
+        """Repaint environments from their whole cut state (after a reset or a state restore)."""
+        if self.tissue is None or self._render_device is None:
+            return
+        every_tile = [(ti, tj) for ti in range(TILES) for tj in range(TILES)]
+        for env in envs:
+            self._wound_painter.clear(env)
+            self._wound_painter.paint(env, self.tissue.removed_ids(env))
+            self._refresh_wound(env, every_tile)
 
     def _materials(self) -> dict[str, sapien.render.RenderMaterial]:
         out = {}
@@ -306,6 +362,7 @@ class CataractIncisionEnv(BaseEnv):
         self.agent.reset(qpos)
         if self.tissue is not None:
             self.tissue.reset(env_idx)
+            self._repaint_wound(env_idx.tolist())
 
     def _get_obs_extra(self, info: dict):
         extra = dict(tcp_pose=self.agent.tcp_pose.raw_pose, edge_to_eye_distance_m=self.edge_to_eye_distance()[:, None])
@@ -342,9 +399,15 @@ class CataractIncisionEnv(BaseEnv):
             if self.gpu_sim_enabled:
                 self.scene._gpu_fetch_all()  # ManiSkill fetches only after this hook
             self.tissue.step(self._tcp_before, self.agent.tcp_pose.raw_pose)
+            if self._render_device is not None:
+                env, ids = self.tissue.step_removed()
+                for e in torch.unique(env).tolist():
+                    self._refresh_wound(e, self._wound_painter.paint(e, ids[env == e]))
 
     def get_state_dict(self):
-        state = super().get_state_dict()
+        # Without dynamic actors ManiSkill returns an empty "actors" group, which trajectory files drop (and
+        # replay then misses): leave it out.
+        state = {k: v for k, v in super().get_state_dict().items() if not (isinstance(v, dict) and not v)}
         if self.tissue is not None:
             t = self.tissue
             # int16 halves of the bit words: exact in the float32 of get_state()'s flat vector.
@@ -369,6 +432,7 @@ class CataractIncisionEnv(BaseEnv):
         t.torn_count[idx] = rows(tissue["torn"], torch.int64)
         for x in (t.step_cut, t.step_torn, t.stress_m3):
             x[idx] = 0
+        self._repaint_wound(range(self.num_envs) if env_idx is None else torch.as_tensor(env_idx).tolist())
 
     def set_state(self, state, env_idx: torch.Tensor | None = None):
         """Set the state from get_state()'s flat vector, tissue included.

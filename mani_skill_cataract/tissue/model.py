@@ -143,6 +143,7 @@ class TissueModel:
         self.step_cut = torch.zeros_like(self.cut_count)
         self.step_torn = torch.zeros_like(self.cut_count)
         self.stress_m3 = torch.zeros(num_envs, NUM_LABELS, dtype=torch.float64, device=self.device)
+        self._step_removed: list[tuple[torch.Tensor, torch.Tensor]] = []
         lo = grid.origin_m.to(self.device)
         self._box = (lo, lo + torch.tensor(grid.shape, dtype=torch.float64, device=self.device) * grid.voxel_size_m)
 
@@ -168,6 +169,7 @@ class TissueModel:
         env, ids = env[fresh], ids[fresh]
         if ids.numel() == 0:
             return counts
+        self._step_removed.append((env, ids))
         # Distinct bits of one word add up to their OR (int32 wraps the sign bit as two's complement).
         word_key = env * self.grid.state_words + (ids >> 5)
         words, inverse = torch.unique(word_key, return_inverse=True)
@@ -188,6 +190,7 @@ class TissueModel:
         self.step_cut.zero_()
         self.step_torn.zero_()
         self.stress_m3.zero_()
+        self._step_removed = []
         ends = torch.stack([p0, p1], 1)[:, :, None] + torch.einsum("bsij,kj->bski", quat_to_matrix(torch.stack([q0, q1], 1)), edge)
         reach = (ends - ends[:, :1]).norm(dim=-1).amax()  # farthest an edge point moves this step
         margin = float(reach) + self.grid.voxel_size_m
@@ -225,6 +228,13 @@ class TissueModel:
             self.step_torn += self._remove(benv[tearing], bid[tearing])
         self.cut_count += self.step_cut
         self.torn_count += self.step_torn
+
+    def step_removed(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(env, id) of every voxel the last step removed, cut or torn."""
+        if not self._step_removed:
+            empty = torch.zeros(0, dtype=torch.int64, device=self.device)
+            return empty, empty
+        return torch.cat([e for e, _ in self._step_removed]), torch.cat([i for _, i in self._step_removed])
 
     def removed_ids(self, env: int) -> torch.Tensor:
         """Ids of the voxels removed in one environment."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -33,3 +34,26 @@ def grid_for_eye(params: EyeParams, voxel_size_m: float, device="cpu", root: Pat
                     label=grid.run_label, id0=grid.run_id0), tmp)
     os.replace(tmp, path)
     return grid.to(device)
+
+
+def wound_tile_dir(params: EyeParams, grid: VoxelGrid, root: Path | None = None) -> Path:
+    """Folder of the wound tiles' meshes (``tile_<i>_<j>.glb``) for an eye and its grid, made once."""
+    from mani_skill_cataract.anatomy.geometry import build_geometry
+    from mani_skill_cataract.tissue.visual import TILES, tile_mesh
+
+    key = hashlib.sha256(json.dumps(dict(params=params.to_dict(), h=grid.voxel_size_m, shape=list(grid.shape), format=FORMAT), sort_keys=True).encode()).hexdigest()[:16]
+    out = (root or cache_dir()) / "wound_tiles" / key
+    if (out / "done").is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{key}-", dir=out.parent))
+    geo = build_geometry(params, dtype=torch.float64)
+    for ti in range(TILES):
+        for tj in range(TILES):
+            (tmp / f"tile_{ti}_{tj}.glb").write_bytes(tile_mesh(geo, grid, ti, tj).export(file_type="glb"))
+    (tmp / "done").write_text("")
+    try:
+        os.replace(tmp, out)
+    except OSError:  # made by another process meanwhile
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out

@@ -23,7 +23,9 @@ environment, from the voxels removed so far (cut or torn alike):
 ``internal_perforations`` (B,) int64
     Number of separate openings of the posterior layer: connected components (26-connectivity in voxel index
     space) of its removed voxels. One for a clean entry; several mean a ragged internal opening. 0 until the
-    layer is breached.
+    layer is breached. Meaningful only where the layer is at least a voxel thick: the real eye's is 0.015 mm, so
+    at coarser voxels it is a patchy sheet of disconnected voxels and a clean cut through it counts several
+    components (8 at 0.05 mm, 13 at 0.025 mm for a full-width cut of the default eye); its width errs too.
 ``tunnel_length_m`` (B,), metres
     Distance from the external opening's centre to the internal one's: the length of the tunnel through the
     stroma (about 2 mm for a good incision, under about 1.5 mm leaks). As the centres lie at the layers'

@@ -1,0 +1,148 @@
+"""The tissue model inside CataractIncision-v1: info, state save/restore, replay, and the wound in the images."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+import torch
+from mani_skill.utils.wrappers import RecordEpisode
+
+import mani_skill_cataract  # noqa: F401
+from mani_skill_cataract.anatomy import Tissue
+
+ENV_ID = "CataractIncision-v1"
+TILT = 0.44  # rad: the blade's plane about 25 deg from the iris plane
+INTO = np.array([-math.cos(TILT), 0.0, -math.sin(TILT), 0.0, 0.0, 0.0], dtype=np.float32)  # along the blade
+AWAY = np.array([[-0.012, 0.012, 0.028, 0.0, 0.3, 0.0]])  # a tool pose out of the cameras' way
+
+
+def start_at_temporal_limbus(env) -> None:
+    """Tip 0.3 mm outside the limbus, over the cornea's edge, blade pointing at the axis and tilted."""
+    u = env.unwrapped
+    g = u.eye.geometry
+    x = float(g.r_l[0]) + 0.3e-3
+    z = float(g.z_ca[0] + torch.sqrt(g.R_a**2 - (g.r_l[0] - 0.5e-3) ** 2)) + 0.3e-3
+    u.agent.robot.set_qpos(torch.tensor([[x, 0.0, z, math.pi, TILT, 0.0]]))
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make(ENV_ID, obs_mode="rgb+segmentation", control_mode="pd_ee_delta_pose")
+    yield e
+    e.close()
+
+
+def test_cutting_into_the_cornea_reports_cut_tissue_per_label(env):
+    env.reset(seed=0)
+    start_at_temporal_limbus(env)
+    totals = []
+    for _ in range(10):
+        _, _, _, _, info = env.step(INTO)
+        totals.append(int(info["tissue_cut"].sum()))
+    cut = info["tissue_cut"][0]
+    for t in (Tissue.CORNEA_EPITHELIUM, Tissue.CORNEA_STROMA):
+        assert cut[t] > 0, t.name
+    assert cut[Tissue.IRIS] == 0 and cut[Tissue.LENS] == 0 and int(info["tissue_torn"].sum()) == 0
+    assert totals == sorted(totals) and totals[-1] > totals[0]
+    assert int(info["tissue_cut_step"].sum()) == totals[-1] - totals[-2]
+
+
+def _images(env, obs):
+    return {c: obs["sensor_data"][c]["rgb"][0].clone() for c in ("top", "side", "corner")}
+
+
+def _away(env):
+    env.unwrapped.agent.robot.set_qpos(torch.tensor(AWAY, dtype=torch.float32))
+    return env.unwrapped.get_obs()
+
+
+def test_the_wound_shows_in_the_cameras_where_it_is_and_nowhere_else(env):
+    env.reset(seed=0)
+    before = _images(env, _away(env))
+    start_at_temporal_limbus(env)
+    for _ in range(10):
+        env.step(INTO)
+    after = _images(env, _away(env))
+    for cam in ("top", "side", "corner"):
+        assert (after[cam] != before[cam]).any(), cam
+    # In the top view (+x right, +y up) the wound lies at the temporal (+x) limbus, on the horizontal meridian.
+    changed = (after["top"] != before["top"]).any(-1)
+    rows, cols = torch.nonzero(changed, as_tuple=True)
+    assert cols.float().mean() > 64 + 25 and (rows.float().mean() - 64).abs() < 10
+    far = torch.zeros_like(changed)
+    far[:, :60] = True  # the nasal half
+    assert not (changed & far).any()
+
+
+def test_save_cut_more_restore_gives_back_the_grid_counts_and_images(env):
+    env.reset(seed=0)
+    start_at_temporal_limbus(env)
+    for _ in range(6):
+        env.step(INTO)
+    saved = env.unwrapped.get_state_dict()
+    removed = env.unwrapped.tissue.removed.clone()
+    images = _images(env, env.unwrapped.get_obs())
+    for _ in range(5):
+        env.step(INTO)
+    assert not torch.equal(env.unwrapped.tissue.removed, removed)
+    env.unwrapped.set_state_dict(saved)
+    assert torch.equal(env.unwrapped.tissue.removed, removed)
+    assert torch.equal(env.unwrapped.tissue.cut_count, saved["tissue"]["cut"])
+    restored = _images(env, env.unwrapped.get_obs())
+    for cam in images:
+        assert torch.equal(restored[cam], images[cam]), cam
+    # The flat state vector round-trips too.
+    flat = env.unwrapped.get_state()
+    env.step(INTO)
+    env.unwrapped.set_state(flat)
+    assert torch.equal(env.unwrapped.tissue.removed, removed)
+
+
+def test_a_reset_clears_the_wound(env):
+    env.reset(seed=0)
+    start_at_temporal_limbus(env)
+    for _ in range(8):
+        env.step(INTO)
+    assert env.unwrapped.tissue.removed.any()
+    env.reset(seed=0)
+    assert not env.unwrapped.tissue.removed.any() and int(env.unwrapped.tissue.cut_count.sum()) == 0
+    clean = gym.make(ENV_ID, obs_mode="rgb", control_mode="pd_ee_delta_pose")
+    obs_clean, _ = clean.reset(seed=0)
+    obs, _ = env.reset(seed=0)
+    assert torch.equal(obs["sensor_data"]["top"]["rgb"], obs_clean["sensor_data"]["top"]["rgb"])
+    clean.close()
+
+
+def test_recorded_cut_replays_identically_with_env_states(tmp_path):
+    env = RecordEpisode(
+        gym.make(ENV_ID, obs_mode="state", control_mode="pd_ee_delta_pose", render_backend="none", max_episode_steps=20),
+        output_dir=str(tmp_path), trajectory_name="cut", save_video=False, record_env_state=True,
+    )
+    env.reset(seed=0)
+    start_at_temporal_limbus(env)
+    for _ in range(12):
+        env.step(INTO)
+    env.close()
+    meta = json.loads((tmp_path / "cut.json").read_text())
+    meta["env_info"]["env_id"] = f"mani_skill_cataract:{ENV_ID}"
+    (tmp_path / "cut.json").write_text(json.dumps(meta))
+    out = subprocess.run(
+        [sys.executable, "-m", "mani_skill_cataract.tools.replay_trajectory", "--traj-path", str(tmp_path / "cut.h5"),
+         "--use-env-states", "--save-traj", "--allow-failure", "-o", "state", "-b", "physx_cpu"],
+        capture_output=True, text=True,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    replayed = sorted(p for p in tmp_path.glob("cut.*.h5"))
+    assert replayed, list(tmp_path.iterdir())
+    with h5py.File(tmp_path / "cut.h5") as a, h5py.File(replayed[0]) as b:
+        ra = a["traj_0/env_states/tissue/removed"][()]
+        rb = b["traj_0/env_states/tissue/removed"][()]
+        assert ra.shape == rb.shape and ra.shape[0] == 13
+        assert np.array_equal(ra, rb)
+        assert ra[-1].any() and not ra[0].any()  # it did cut
