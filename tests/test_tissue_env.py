@@ -53,6 +53,21 @@ def test_cutting_into_the_cornea_reports_cut_tissue_per_label(env):
     assert int(info["tissue_cut_step"].sum()) == totals[-1] - totals[-2]
 
 
+def test_a_full_entry_into_the_chamber_has_one_internal_opening_and_a_tunnel(env):
+    env.reset(seed=0)
+    start_at_temporal_limbus(env)
+    empty = env.unwrapped.wound_geometry()
+    assert torch.isnan(empty["external_width_m"]).all() and int(empty["internal_perforations"][0]) == 0
+    for _ in range(16):
+        env.step(INTO)
+    w = env.unwrapped.wound_geometry()
+    assert int(w["internal_perforations"][0]) == 1
+    assert 1.5e-3 < float(w["external_width_m"][0]) < 3.2e-3  # the blade is 2.75 mm wide at its shoulders
+    assert 0.3e-3 < float(w["tunnel_length_m"][0]) < 2.5e-3
+    # Both openings lie on the temporal side, the internal one nearer the axis.
+    assert 0 < float(w["internal_center_m"][0, 0]) < float(w["external_center_m"][0, 0])
+
+
 def _images(env, obs):
     return {c: obs["sensor_data"][c]["rgb"][0].clone() for c in ("top", "side", "corner")}
 

@@ -58,6 +58,7 @@ from mani_skill_cataract.tissue import TissueModel, check_voxel_size
 from mani_skill_cataract.tissue.model import NUM_LABELS
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
+from mani_skill_cataract.tissue.wound import wound_geometry
 
 # Default control mode per stage: the low-poly stage has fewer degrees of freedom (the paper's curriculum).
 STAGE_CONTROL_MODE = {"low_poly": "pd_ee_delta_pos", "high_poly": "pd_ee_delta_pose"}
@@ -390,6 +391,12 @@ class CataractIncisionEnv(BaseEnv):
         )
 
     # ---------------------------------------------------------------------------------------------- tissue
+    def wound_geometry(self) -> dict[str, torch.Tensor]:
+        """The incision's openings and tunnel per env (see :func:`mani_skill_cataract.tissue.wound.wound_geometry`)."""
+        if self.tissue is None:
+            raise ValueError("wound_geometry needs the tissue model: make the env with a voxel_size_m, not None")
+        return wound_geometry(self.tissue)
+
     def _before_control_step(self):
         if self.tissue is not None:
             self._tcp_before = self.agent.tcp_pose.raw_pose.clone()

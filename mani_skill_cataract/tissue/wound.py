@@ -1,13 +1,14 @@
 """Geometry of the incision's wound, measured from the removed voxels of a :class:`TissueModel`.
 
 A clear corneal incision has two openings joined by a tunnel through the stroma: the **external opening**, where
-the blade crossed the corneal surface layer (the epithelium), and the **internal opening**, where it crossed the
-posterior surface layer (Descemet's membrane and the endothelium). :func:`wound_geometry` measures, for every
+the blade crossed the corneal surface, and the **internal opening**, where it crossed the posterior surface
+(Descemet's membrane and the endothelium). A removed corneal voxel belongs to the external opening when it is the
+top of its column's tissue (air above it), to the internal one when it is the bottom (aqueous below): the
+surfaces at any voxel size, even where a 0.01-0.05 mm layer is thinner than a voxel. :func:`wound_geometry` measures, for every
 environment, from the voxels removed so far (cut or torn alike):
 
 ``external_center_m`` (B, 3), metres, world (eye) frame
-    Centroid of the removed ``CORNEA_EPITHELIUM`` voxel centres: the middle of the external opening, at the
-    epithelium's mid-depth.
+    Centroid of the removed surface voxels' centres: the middle of the external opening.
 ``external_width_m`` (B,), metres
     Extent of those voxels along the opening's long axis, plus one voxel size (so that it measures the voxels'
     cubes, not their centres). The long axis is the principal (largest-variance) axis of the voxel centres; the
@@ -19,13 +20,11 @@ environment, from the voxels removed so far (cut or torn alike):
     Compare with the blade's width, allowing for that: a wound wider than the blade by more than about 0.3 mm
     is a complication.
 ``internal_center_m`` (B, 3), ``internal_width_m`` (B,), metres
-    The same for the removed ``CORNEA_ENDOTHELIUM`` voxels: the internal opening into the anterior chamber.
+    The same for the removed posterior-surface voxels: the internal opening into the anterior chamber.
 ``internal_perforations`` (B,) int64
-    Number of separate openings of the posterior layer: connected components (26-connectivity in voxel index
-    space) of its removed voxels. One for a clean entry; several mean a ragged internal opening. 0 until the
-    layer is breached. Meaningful only where the layer is at least a voxel thick: the real eye's is 0.015 mm, so
-    at coarser voxels it is a patchy sheet of disconnected voxels and a clean cut through it counts several
-    components (8 at 0.05 mm, 13 at 0.025 mm for a full-width cut of the default eye); its width errs too.
+    Number of separate openings of the posterior surface: connected components (8-connectivity over the grid's
+    columns, as the surface is a height field) of its removed voxels. One for a clean entry; several mean a
+    ragged internal opening. 0 until the surface is breached.
 ``tunnel_length_m`` (B,), metres
     Distance from the external opening's centre to the internal one's: the length of the tunnel through the
     stroma (about 2 mm for a good incision, under about 1.5 mm leaks). As the centres lie at the layers'
@@ -45,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from mani_skill_cataract.anatomy.tissue import Tissue
+from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
 from mani_skill_cataract.tissue.model import TissueModel
 
 DENSE_BOX_LIMIT = 2**24  # voxels of the dense box for scipy.ndimage.label; larger boxes use the sparse graph
@@ -128,21 +127,29 @@ def wound_geometry(model: TissueModel) -> dict[str, torch.Tensor]:
     labels = grid.labels(ids) if ids.numel() else torch.zeros(0, dtype=torch.uint8, device=dev)
     out: dict[str, torch.Tensor] = {}
     openings = {}
-    for name, tissue in (("external", Tissue.CORNEA_EPITHELIUM), ("internal", Tissue.CORNEA_ENDOTHELIUM)):
-        sel = labels == int(tissue)
-        ijk = grid.indices(ids[sel])
-        centres = grid.origin_m.to(dev) + (ijk.to(torch.float64) + 0.5) * h
-        centre, width = _opening(centres, env[sel], B, h)
+    # The openings are the removed corneal voxels at the top (external) and the bottom (internal) of their
+    # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved.
+    ijk_all = grid.indices(ids)
+    centres_all = grid.origin_m.to(dev) + (ijk_all.to(torch.float64) + 0.5) * h
+    up = torch.tensor([0.0, 0.0, h], dtype=torch.float64, device=dev)
+    cornea = torch.isin(labels, torch.tensor([int(t) for t in CORNEA_LAYERS], dtype=torch.uint8, device=dev))
+    surface = {"external": grid.lookup(centres_all + up) < 0, "internal": grid.lookup(centres_all - up) < 0}
+    for name in ("external", "internal"):
+        sel = cornea & surface[name]
+        centre, width = _opening(centres_all[sel], env[sel], B, h)
         out[f"{name}_center_m"] = centre.to(torch.float32)
         out[f"{name}_width_m"] = width.to(torch.float32)
-        openings[name] = (centre, env[sel], ijk)
+        openings[name] = (centre, env[sel], ijk_all[sel])
     _, env_i, ijk_i = openings["internal"]
     perforations = torch.zeros(B, dtype=torch.int64)
     if env_i.numel():
         env_np, ijk_np = env_i.cpu().numpy(), ijk_i.cpu().numpy()
         bounds = np.searchsorted(env_np, np.arange(B + 1))  # pairs are sorted by env
         for b in np.nonzero(np.diff(bounds))[0]:
-            perforations[b] = count_components(ijk_np[bounds[b] : bounds[b + 1]])
+            # The posterior surface is a height field over the columns: count components of its columns.
+            columns = ijk_np[bounds[b] : bounds[b + 1]].copy()
+            columns[:, 2] = 0
+            perforations[b] = count_components(np.unique(columns, axis=0))
     out["internal_perforations"] = perforations.to(dev)
     out["tunnel_length_m"] = (openings["external"][0] - openings["internal"][0]).norm(dim=-1).to(torch.float32)
     return out
