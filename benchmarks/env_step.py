@@ -3,7 +3,7 @@
     python benchmarks/env_step.py [--steps 30] [--rounds 5] [--obs-modes state rgb]
 
 The bare scene ("BareKeratomeScene-v0", defined here) is the same task with the same keratome, cameras,
-lighting and drape (the dark field around the eye) but no eye: what SAPIEN does on this machine for these
+lighting and drape (the dark field around the eye) but no eye, all with the tissue model off: what SAPIEN does on this machine for these
 cameras. A second baseline, "EmptyKeratomeScene-v0", drops the drape as well, so the frames are empty apart
 from the tool; it shows what filling the frame costs a software rasteriser whatever is drawn.
 
@@ -61,6 +61,7 @@ def main() -> None:
     args = parser.parse_args()
 
     rng = np.random.default_rng(0)
+    # The scene alone: the tissue model is off (benchmarks/tissue_step.py measures what it adds).
     variants = {
         "empty (tool only)": dict(id="EmptyKeratomeScene-v0"),
         "bare (no eye)": dict(id="BareKeratomeScene-v0"),
@@ -72,7 +73,7 @@ def main() -> None:
         envs = {}
         for name, spec in variants.items():
             spec = dict(spec)
-            env = gym.make(spec.pop("id"), obs_mode=obs_mode, control_mode=args.control_mode, **spec)
+            env = gym.make(spec.pop("id"), obs_mode=obs_mode, control_mode=args.control_mode, voxel_size_m=None, **spec)
             env.reset(seed=0)
             time_steps(env, 5, rng)  # warm-up: first renders compile shaders
             envs[name] = env

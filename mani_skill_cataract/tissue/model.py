@@ -184,6 +184,18 @@ class TissueModel:
     # ------------------------------------------------------------------------------------------- stepping
     def step(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
         """Advance the cut state by one control step; poses are (B, 7) world p + wxyz q of the blade tip."""
+        if self.device.type != "cpu":
+            return self._step(pose_before, pose_after)
+        # On the CPU the tensors here are small (thousands of elements): torch's thread pool only adds latency,
+        # and next to PhysX's worker threads a lot of it (a step took 66 ms instead of 6 on 2 cores).
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._step(pose_before, pose_after)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _step(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
         p0, q0 = pose_before[:, :3].to(torch.float64), pose_before[:, 3:].to(torch.float64)
         p1, q1 = pose_after[:, :3].to(torch.float64), pose_after[:, 3:].to(torch.float64)
         edge, normal = self.samples["edge"], self.samples["edge_normal"]
