@@ -28,7 +28,7 @@ from mani_skill_cataract.anatomy.tissue import Tissue
 from mani_skill_cataract.tissue.grid import VoxelGrid
 
 NUM_LABELS = len(Tissue)
-BLUNT_SPACING_M = 0.05e-3  # blunt parts are sampled this finely (or at the voxel size, if coarser)
+BLUNT_SPACING_M = 0.1e-3  # blunt parts are sampled this finely (or at the voxel size, if coarser)
 EDGE_CLEARANCE_M = 0.03e-3  # blunt samples keep this far (or a voxel) from the sharp edges
 
 # Volume of blade (m^3) that may press into a tissue before it tears: soft, thin or delicate tissue tears
@@ -144,6 +144,7 @@ class TissueModel:
         self.step_torn = torch.zeros_like(self.cut_count)
         self.stress_m3 = torch.zeros(num_envs, NUM_LABELS, dtype=torch.float64, device=self.device)
         self._step_removed: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self._edge_reach = float(self.samples["edge"].norm(dim=-1).max())
         lo = grid.origin_m.to(self.device)
         self._box = (lo, lo + torch.tensor(grid.shape, dtype=torch.float64, device=self.device) * grid.voxel_size_m)
 
@@ -203,13 +204,15 @@ class TissueModel:
         self.step_torn.zero_()
         self.stress_m3.zero_()
         self._step_removed = []
+        # No edge point moves farther than the tip's shift plus the turn times the edge's reach from the tip.
+        turn = 2 * torch.acos((q0 * q1).sum(-1).abs().clamp(max=1.0))
+        reach = float(((p1 - p0).norm(dim=-1) + turn * self._edge_reach).amax())
         ends = torch.stack([p0, p1], 1)[:, :, None] + torch.einsum("bsij,kj->bski", quat_to_matrix(torch.stack([q0, q1], 1)), edge)
-        reach = (ends - ends[:, :1]).norm(dim=-1).amax()  # farthest an edge point moves this step
-        margin = float(reach) + self.grid.voxel_size_m
+        margin = reach + self.grid.voxel_size_m
         near = ((ends >= self._box[0] - margin) & (ends <= self._box[1] + margin)).all(-1).any()
         if not bool(near):
             return
-        substeps = max(1, int(math.ceil(float(reach) / (self.grid.voxel_size_m / 2))))
+        substeps = max(1, int(math.ceil(reach / (self.grid.voxel_size_m / 2))))
         t = torch.linspace(0.0, 1.0, substeps + 1, dtype=torch.float64, device=self.device)
         rot = quat_to_matrix(slerp(q0, q1, t))  # (B, S+1, 3, 3)
         pos = p0[:, None] + t[None, :, None] * (p1 - p0)[:, None]
@@ -219,9 +222,9 @@ class TissueModel:
         lead = (local * normal).sum(-1)
         inplane = local[..., :2].norm(dim=-1)
         cuts = (lead > 0) & (local[..., 2].abs() <= inplane)
-        ids = self.grid.lookup(pts[:, 1:])
-        hit = cuts & (ids >= 0)
-        env = torch.arange(self.num_envs, device=self.device)[:, None, None].expand_as(ids)
+        ids = self.grid.lookup(pts[:, 1:][cuts])  # only where an edge leads
+        env = torch.arange(self.num_envs, device=self.device)[:, None, None].expand_as(cuts)[cuts]
+        hit = ids >= 0
         self.step_cut += self._remove(env[hit], ids[hit])
 
         # Blunt contact at the new pose.
