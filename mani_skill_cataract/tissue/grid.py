@@ -4,8 +4,8 @@ The grid spans a box around the front of the eye: the whole cornea, the limbus a
 through the iris to the front of the lens. Only solid tissue is stored (fluids and air are not), and only as
 runs: along each vertical column of voxels, consecutive voxels of one tissue form a run. Every stored voxel has
 an id, contiguous within a run, so per-environment state is one bit per id. The tissue is a thin shell, so this
-is small: at 0.05 mm the default eye has about 1.7M tissue voxels (210 kB of bits per environment), at 0.01 mm
-about 200M (25 MB per environment; the runs, shared by all environments, take about 130 MB).
+is small: at 0.05 mm the default eye has 1.9M tissue voxels (0.23 MB of bits per environment), at 0.01 mm 242M
+(29 MB per environment; the runs, shared by all environments, take 149 MB). Measured by benchmarks/tissue_step.py.
 """
 from __future__ import annotations
 
