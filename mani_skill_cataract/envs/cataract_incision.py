@@ -218,7 +218,7 @@ class CataractIncisionEnv(BaseEnv):
                 raise ValueError(
                     "randomize_anatomy with num_envs > 1 needs voxel_size_m=None: parallel envs share one voxel grid"
                 )
-            grid = grid_for_eye(params[0], self.voxel_size_m, device=self.device)
+            grid = grid_for_eye(params[0], self.voxel_size_m, device=self.device, cache=not self.randomize_anatomy)
             self.tissue = TissueModel(grid, self.agent.blade, self.num_envs, self.device, self.tear_threshold_m3)
             if self._render_device is not None:
                 self._build_wound_tiles(params[0], grid)

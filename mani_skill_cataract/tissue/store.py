@@ -17,9 +17,12 @@ from mani_skill_cataract.tissue.grid import VoxelGrid, check_voxel_size
 FORMAT = 1  # bump when the grid's construction changes, so stale caches are rebuilt
 
 
-def grid_for_eye(params: EyeParams, voxel_size_m: float, device="cpu", root: Path | None = None) -> VoxelGrid:
-    """The eye's voxel grid, from the cache or built (and cached, written atomically)."""
+def grid_for_eye(params: EyeParams, voxel_size_m: float, device="cpu", root: Path | None = None, cache: bool = True) -> VoxelGrid:
+    """The eye's voxel grid, from the cache or built (and cached, written atomically, unless ``cache`` is False:
+    randomised eyes, one per episode, would fill the disk)."""
     h = check_voxel_size(voxel_size_m)
+    if not cache:
+        return VoxelGrid.for_eye(params, h).to(device)
     key = hashlib.sha256(json.dumps(dict(params=params.to_dict(), h=h, format=FORMAT), sort_keys=True).encode()).hexdigest()[:16]
     path = (root or cache_dir()) / "grids" / f"{key}.pt"
     if path.is_file():
