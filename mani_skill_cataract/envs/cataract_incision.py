@@ -320,7 +320,7 @@ class CataractIncisionEnv(BaseEnv):
 
     @property
     def segmentation_ids(self) -> dict[str, int | torch.Tensor]:
-        """Segmentation id of every eye part, the drape, and each keratome link (``keratome/<link>``).
+        """Segmentation id of every eye part, the drape, each keratome link (``keratome/<link>``) and wound tile.
 
         An id is an int when it is the same in every sub-scene (always, unless anatomy is randomised on the
         GPU, where each sub-scene's eye is its own actor and the value is a (num_envs,) tensor).
@@ -332,6 +332,8 @@ class CataractIncisionEnv(BaseEnv):
 
         out = {name: seg_id(actor) for name, actor in self.eye_parts.items()}
         out["drape"] = seg_id(self.drape)
+        for (ti, tj), actor in getattr(self, "wound_tiles", {}).items():
+            out[f"wound/{ti}_{tj}"] = seg_id(actor)
         for link in self.agent.robot.links:
             out[f"keratome/{link.name}"] = seg_id(link)
         return out
