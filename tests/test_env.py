@@ -584,7 +584,7 @@ def test_randomize_anatomy(random_anatomy_env):
     assert p1[0] != EyeParams()
     assert torch.equal(img1, img1_again)
     assert not torch.equal(img1, img2)  # a different eye is rendered
-    assert any((cache / "eyes" / "low_poly").glob("*/params.json"))
+    assert any((cache / "eyes" / "low_poly").glob("*/render/sclera.glb"))
 
 
 # --------------------------------------------------------------------------------------------- rendering devices

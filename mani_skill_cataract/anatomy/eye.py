@@ -1,11 +1,6 @@
 """The eye of a running environment: its dimensions, derived geometry, and queries on world points."""
 from __future__ import annotations
 
-import hashlib
-import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
@@ -15,7 +10,7 @@ from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.tissue import tissue_at
-from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir
+from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir, cache_key, cached_folder
 
 
 class Eye:
@@ -68,18 +63,6 @@ def mesh_dir(params: EyeParams, stage: str, cache_root: Path | None = None) -> P
     """
     if params == EyeParams():
         return EYE_ASSET_DIR / stage
-    root = cache_root or cache_dir()
-    key = hashlib.sha256(json.dumps(params.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
-    out = root / "eyes" / stage / key
-    if (out / "params.json").is_file():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=out.parent))
+    out = (cache_root or cache_dir()) / "eyes" / stage / cache_key(params=params.to_dict())
     drawn = set(RENDER_MESH.values()) | {"render/cornea_glass"}  # what the env loads; tissue solids stay out
-    write_meshes({k: m for k, m in build_meshes(params, stage).items() if k in drawn}, tmp)
-    (tmp / "params.json").write_text(json.dumps(params.to_dict(), sort_keys=True))
-    try:
-        os.replace(tmp, out)
-    except OSError:  # another process cached the same eye first
-        shutil.rmtree(tmp, ignore_errors=True)
-    return out
+    return cached_folder(out, lambda tmp: write_meshes({k: m for k, m in build_meshes(params, stage).items() if k in drawn}, tmp))

@@ -293,7 +293,7 @@ def profiles(geo: EyeGeometry, detail: Detail) -> dict[str, tuple[np.ndarray, bo
     out["iris"] = (iris, True, np.concatenate([(ri - r_p) / (r_i - r_p), (ri[::-1] - r_p) / (r_i - r_p)]))
 
     # Lens and capsule.
-    r_le, t_cap = f("r_le"), f("t_cap")
+    t_cap = f("t_cap")
     lens_outer = _lens_curve(g, 0.0, detail.lens_arc)
     lens_inner = _lens_curve(g, t_cap, detail.lens_arc)
     out["lens"] = (lens_inner, False, None)

@@ -55,7 +55,6 @@ from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
-from mani_skill_cataract.tissue.model import NUM_LABELS
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
 from mani_skill_cataract.tissue.wound import wound_geometry
@@ -280,11 +279,10 @@ class CataractIncisionEnv(BaseEnv):
         """Repaint environments from their whole cut state (after a reset or a state restore)."""
         if self.tissue is None or self._render_device is None:
             return
-        every_tile = [(ti, tj) for ti in range(TILES) for tj in range(TILES)]
         for env in envs:
+            held = self._wound_painter.painted_tiles(env)
             self._wound_painter.clear(env)
-            self._wound_painter.paint(env, self.tissue.removed_ids(env))
-            self._refresh_wound(env, every_tile)
+            self._refresh_wound(env, held | self._wound_painter.paint(env, self.tissue.removed_ids(env)))
 
     def _materials(self) -> dict[str, sapien.render.RenderMaterial]:
         out = {}

@@ -114,7 +114,11 @@ class VoxelGrid:
 
     def centers(self, ids: torch.Tensor) -> torch.Tensor:
         """World centres (float64, (..., 3)) of voxel ids (all >= 0)."""
-        return self.origin_m + (self.indices(ids).to(torch.float64) + 0.5) * self.voxel_size_m
+        return self.index_centers(self.indices(ids))
+
+    def index_centers(self, ijk: torch.Tensor) -> torch.Tensor:
+        """World centres (float64, (..., 3)) of voxel indices (..., 3)."""
+        return self.origin_m.to(ijk.device) + (ijk.to(torch.float64) + 0.5) * self.voxel_size_m
 
     # ------------------------------------------------------------------------------------------- building
     @classmethod

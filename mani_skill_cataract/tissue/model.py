@@ -251,12 +251,19 @@ class TissueModel:
             return empty, empty
         return torch.cat([e for e, _ in self._step_removed]), torch.cat([i for _, i in self._step_removed])
 
+    def removed_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(env, id) int64 of every removed voxel of every environment, sorted by env then id."""
+        return _set_bits(self.removed)
+
     def removed_ids(self, env: int) -> torch.Tensor:
         """Ids of the voxels removed in one environment."""
-        words = self.removed[env]
-        nz = torch.nonzero(words, as_tuple=True)[0]
-        if nz.numel() == 0:
-            return torch.zeros(0, dtype=torch.int64, device=self.device)
-        bits = ((words[nz, None] >> torch.arange(32, device=self.device, dtype=torch.int32)) & 1).bool()
-        w, b = torch.nonzero(bits, as_tuple=True)
-        return nz[w].to(torch.int64) * 32 + b
+        return _set_bits(self.removed[env : env + 1])[1]
+
+
+def _set_bits(words: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(row, bit index) int64 of the set bits of (R, W) int32 words, sorted."""
+    row, word = torch.nonzero(words, as_tuple=True)
+    shifts = torch.arange(32, device=words.device, dtype=torch.int32)
+    bits = ((words[row, word][:, None] >> shifts) & 1).bool()
+    which, bit = torch.nonzero(bits, as_tuple=True)
+    return row[which].to(torch.int64), word[which].to(torch.int64) * 32 + bit

@@ -78,6 +78,10 @@ class WoundPainter:
         self.images = np.zeros((num_envs, TILES, TILES, T, T, 4), dtype=np.uint8)
         self.rank = np.zeros((num_envs, TILES, TILES, T, T), dtype=np.int64)
 
+    def painted_tiles(self, env: int) -> set[tuple[int, int]]:
+        """Tiles of one env that hold any wound."""
+        return set(map(tuple, np.argwhere(self.images[env, ..., 3].any(axis=(-1, -2))).tolist()))
+
     def clear(self, env: int) -> None:
         self.images[env] = 0
         self.rank[env] = 0

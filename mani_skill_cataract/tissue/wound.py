@@ -51,19 +51,6 @@ DENSE_BOX_LIMIT = 2**24  # voxels of the dense box for scipy.ndimage.label; larg
 _NAN = float("nan")
 
 
-def removed_pairs(model: TissueModel) -> tuple[torch.Tensor, torch.Tensor]:
-    """(env, id) int64 pairs of every removed voxel of every environment, sorted by env then id."""
-    words = model.removed
-    env, word = torch.nonzero(words, as_tuple=True)
-    if env.numel() == 0:
-        empty = torch.zeros(0, dtype=torch.int64, device=model.device)
-        return empty, empty
-    shifts = torch.arange(32, device=words.device, dtype=torch.int32)
-    bits = ((words[env, word][:, None] >> shifts) & 1).bool()
-    row, bit = torch.nonzero(bits, as_tuple=True)
-    return env[row].to(torch.int64), word[row].to(torch.int64) * 32 + bit
-
-
 def _opening(centres: torch.Tensor, env: torch.Tensor, num_envs: int, h: float):
     """Per-env centroid (B, 3) and long-axis extent + h (B,) of voxel centres (N, 3) float64; NaN where empty."""
     dev = centres.device
@@ -123,14 +110,14 @@ def wound_geometry(model: TissueModel) -> dict[str, torch.Tensor]:
     """The external and internal openings and the tunnel of every environment (see the module docstring)."""
     grid = model.grid
     B, dev, h = model.num_envs, model.device, grid.voxel_size_m
-    env, ids = removed_pairs(model)
+    env, ids = model.removed_pairs()
     labels = grid.labels(ids) if ids.numel() else torch.zeros(0, dtype=torch.uint8, device=dev)
     out: dict[str, torch.Tensor] = {}
     openings = {}
     # The openings are the removed corneal voxels at the top (external) and the bottom (internal) of their
     # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved.
     ijk_all = grid.indices(ids)
-    centres_all = grid.origin_m.to(dev) + (ijk_all.to(torch.float64) + 0.5) * h
+    centres_all = grid.index_centers(ijk_all)
     up = torch.tensor([0.0, 0.0, h], dtype=torch.float64, device=dev)
     cornea = torch.isin(labels, torch.tensor([int(t) for t in CORNEA_LAYERS], dtype=torch.uint8, device=dev))
     surface = {"external": grid.lookup(centres_all + up) < 0, "internal": grid.lookup(centres_all - up) < 0}

@@ -41,8 +41,6 @@ from mani_skill_cataract.agents.keratome.assets import (
     JOINT_UPPER,
     SHAFT_LINK_NAME,
     TCP_LINK_NAME,
-    WORKSPACE_HIGH_M,
-    WORKSPACE_LOW_M,
     urdf_filename,
 )
 from mani_skill_cataract.agents.keratome.blade import BLADE_WIDTHS_MM, BladeGeometry, check_blade_width_mm
