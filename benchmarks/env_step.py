@@ -61,19 +61,23 @@ def main() -> None:
     args = parser.parse_args()
 
     rng = np.random.default_rng(0)
-    # The scene alone: the tissue model is off (benchmarks/tissue_step.py measures what it adds).
+    # The scenes alone have the tissue model off (benchmarks/tissue_step.py measures what it adds); the complete
+    # task is the env's defaults: tissue at 0.05 mm, dense reward, technique rules (high poly).
+    scene = dict(voxel_size_m=None)
     variants = {
-        "empty (tool only)": dict(id="EmptyKeratomeScene-v0"),
-        "bare (no eye)": dict(id="BareKeratomeScene-v0"),
-        "low_poly": dict(id="CataractIncision-v1", stage="low_poly"),
-        "high_poly": dict(id="CataractIncision-v1", stage="high_poly"),
+        "empty (tool only)": dict(id="EmptyKeratomeScene-v0", **scene),
+        "bare (no eye)": dict(id="BareKeratomeScene-v0", **scene),
+        "low_poly": dict(id="CataractIncision-v1", stage="low_poly", **scene),
+        "high_poly": dict(id="CataractIncision-v1", stage="high_poly", **scene),
+        "task low_poly": dict(id="CataractIncision-v1", stage="low_poly", reward_mode="dense"),
+        "task high_poly": dict(id="CataractIncision-v1", stage="high_poly", reward_mode="dense"),
     }
     print(f"CataractIncision-v1 env.step, 1 env, CPU sim, control {args.control_mode}, {args.steps} steps x {args.rounds} rounds")
     for obs_mode in args.obs_modes:
         envs = {}
         for name, spec in variants.items():
             spec = dict(spec)
-            env = gym.make(spec.pop("id"), obs_mode=obs_mode, control_mode=args.control_mode, voxel_size_m=None, **spec)
+            env = gym.make(spec.pop("id"), obs_mode=obs_mode, control_mode=args.control_mode, **spec)
             env.reset(seed=0)
             time_steps(env, 5, rng)  # warm-up: first renders compile shaders
             envs[name] = env

@@ -9,7 +9,7 @@ For each voxel size it reports:
 - the grid's build time (``grid_for_eye``), and whether it came from the cache (``$MANI_SKILL_CATARACT_CACHE``
   or ~/.cache/mani_skill_cataract): a first build at 0.01 mm takes minutes, a cached one under a second;
 - env.step throughput during a realistic incision, as a ratio to the same env with the model off
-  (``voxel_size_m=None``), measured in the same run: obs_mode="state", render_backend="none",
+  (``voxel_size_m=None``), measured in the same run: obs_mode="state", render_backend="none", reward_mode="none",
   control_mode="pd_ee_delta_pose", one env. The tip starts 0.3 mm outside the temporal limbus, blade pointing
   at the axis and pitched 25 deg, and moves along the blade at full speed (0.2 mm/step) for ``--cut-steps``
   steps (through the cornea), then back out as many steps. Only env.step calls are timed;
@@ -59,19 +59,20 @@ def start_pose(env, back_m: float = 0.0) -> torch.Tensor:
 
 
 class Timed:
-    """Wraps an env's ``tissue.step`` (an instance attribute shadows the method) to time each call."""
+    """Wraps an env's ``tissue.step`` (an instance attribute shadows the method) to time each call, and counts
+    its grid's lookups (``grid.find``)."""
 
     def __init__(self, model):
         self.model, self.inner, self.times = model, model.step, []
         self.lookups = 0
         model.step = self
-        inner_lookup = model.grid.lookup
+        inner_find = model.grid.find  # every lookup of voxels in the grid's runs goes through it
 
-        def lookup(*a, **k):
+        def find(*a, **k):
             self.lookups += 1
-            return inner_lookup(*a, **k)
+            return inner_find(*a, **k)
 
-        model.grid.lookup = lookup
+        model.grid.find = find
 
     def __call__(self, *args, **kwargs):
         t0 = time.perf_counter()
@@ -134,7 +135,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
-    make = lambda h: gym.make(ENV_ID, obs_mode="state", render_backend="none", control_mode=args.control_mode, voxel_size_m=h)  # noqa: E731
+    # reward_mode "none" for both: the env refuses a reward without the model, and the reward is not the model's cost.
+    make = lambda h: gym.make(ENV_ID, obs_mode="state", render_backend="none", reward_mode="none",  # noqa: E731
+                              control_mode=args.control_mode, voxel_size_m=h)
 
     print(f"{ENV_ID} tissue model, 1 env, CPU sim, obs state, render_backend none, control {args.control_mode}, "
           f"torch threads {torch.get_num_threads()}")

@@ -1,5 +1,8 @@
-"""Tests of the CataractIncision-v1 task: observations, cameras, episode start, control modes through the env,
-determinism and state round trips, argument checking, the eye API, and the missing-Vulkan error.
+"""Tests of the CataractIncision-v1 task: the state observation's layout, cameras, episode start, control modes
+through the env, argument checking, the eye API, and the missing-Vulkan error.
+
+ManiSkill's interface checks (every obs/reward/control mode and its spaces, seeding, NaN actions, state round
+trips, time limits, record and replay) are in ``test_conformance.py``.
 
 The agent's own precision (every control mode's tracking, IK, clipping) is tested in ``test_keratome.py``;
 here the task is exercised end to end. Environments are expensive to make (the first high-poly renderer start
@@ -17,7 +20,6 @@ import numpy as np
 import pytest
 import torch
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
-from mani_skill.utils.wrappers import CPUGymWrapper
 
 import mani_skill_cataract  # noqa: F401  (registers the env and the agents)
 from mani_skill_cataract.anatomy import CORNEA_LAYERS, EyeParams, Tissue
@@ -72,122 +74,7 @@ def _pose_tool(env, qpos=TOOL_QPOS_ABOVE_CORNEA, seed: int = 0) -> dict:
     return u.get_obs()
 
 
-def _assert_same_tree(a, b, exact=True):
-    if isinstance(a, dict):
-        assert isinstance(b, dict) and a.keys() == b.keys()
-        for k in a:
-            _assert_same_tree(a[k], b[k], exact)
-    else:
-        a, b = torch.as_tensor(a), torch.as_tensor(b)
-        assert a.shape == b.shape and a.dtype == b.dtype
-        if exact:
-            assert torch.equal(a, b)
-        else:
-            assert torch.allclose(a.double(), b.double(), atol=1e-6, rtol=0)
-
-
 # --------------------------------------------------------------------------------------------- observations
-OBS_MODES = [
-    "state_dict",
-    "state",
-    "rgb",
-    "depth",
-    "rgb+depth+segmentation",
-    "pointcloud",
-    "depth+state",
-    "state+rgb+segmentation",
-]
-# Which per-camera textures each image mode must provide (pointcloud is checked separately).
-TEXTURES = {
-    "rgb": ("rgb",),
-    "depth": ("depth",),
-    "rgb+depth+segmentation": ("rgb", "depth", "segmentation"),
-    "depth+state": ("depth",),
-    "state+rgb+segmentation": ("rgb", "segmentation"),
-}
-TEXTURE_SPEC = {"rgb": (3, torch.uint8), "depth": (1, torch.int16), "segmentation": (1, torch.int16)}
-
-
-def _check_batched_obs(obs, mode: str):
-    """Keys, shapes and dtypes of a (batched, torch) observation of ``mode``."""
-    if mode == "state":
-        assert torch.is_tensor(obs) and obs.dtype == torch.float32 and obs.shape == (1, STATE_DIM)
-        assert torch.isfinite(obs).all()
-        return
-    assert isinstance(obs, dict)
-    if "state" in mode.split("+") and mode != "state_dict":
-        # "<visual>+state": the flat state replaces the agent/extra dicts.
-        assert obs["state"].shape == (1, STATE_DIM) and obs["state"].dtype == torch.float32
-        assert "agent" not in obs and "extra" not in obs
-    else:
-        assert obs["agent"]["qpos"].shape == (1, 6) and obs["agent"]["qvel"].shape == (1, 6)
-        assert obs["extra"]["tcp_pose"].shape == (1, 7) and obs["extra"]["tcp_pose"].dtype == torch.float32
-        assert obs["extra"]["edge_to_eye_distance_m"].shape == (1, 1)
-        assert obs["extra"]["edge_to_eye_distance_m"].dtype == torch.float32
-        assert torch.allclose(obs["extra"]["tcp_pose"][:, 3:].norm(dim=1), torch.ones(1), atol=1e-5)  # unit quaternion
-    if mode == "state_dict":
-        assert set(obs) == {"agent", "extra"}
-        return
-    assert set(obs["sensor_param"]) == set(CAMERAS)
-    if mode == "pointcloud":
-        pc = obs["pointcloud"]
-        n = len(CAMERAS) * SIZE * SIZE
-        assert pc["xyzw"].shape == (1, n, 4) and pc["xyzw"].dtype == torch.float32
-        assert pc["rgb"].shape == (1, n, 3) and pc["rgb"].dtype == torch.uint8
-        assert pc["segmentation"].shape == (1, n, 1) and pc["segmentation"].dtype == torch.int16
-        return
-    assert set(obs["sensor_data"]) == set(CAMERAS)
-    shapes = set()
-    for cam in CAMERAS:
-        data = obs["sensor_data"][cam]
-        assert set(data) == set(TEXTURES[mode])
-        for tex, (channels, dtype) in TEXTURE_SPEC.items():
-            if tex in TEXTURES[mode]:
-                assert data[tex].shape == (1, SIZE, SIZE, channels), (cam, tex)
-                assert data[tex].dtype == dtype, (cam, tex)
-                shapes.add(data[tex].shape[1:3])
-        assert obs["sensor_param"][cam]["intrinsic_cv"].shape == (1, 3, 3)
-    assert shapes == {(SIZE, SIZE)}  # all cameras share one resolution
-
-
-def _unbatched_shapes_match(obs, space):
-    """Every leaf of the CPUGymWrapper obs is numpy, unbatched, and has its space's shape and dtype."""
-    if isinstance(space, gym.spaces.Dict):
-        assert isinstance(obs, dict) and set(obs) == set(space.spaces)
-        for k in obs:
-            _unbatched_shapes_match(obs[k], space[k])
-    else:
-        assert isinstance(obs, np.ndarray), type(obs)
-        assert obs.shape == space.shape and obs.dtype == space.dtype
-
-
-@pytest.mark.parametrize("mode", OBS_MODES)
-def test_obs_modes(make_env, mode):
-    env = make_env(obs_mode=mode)
-    obs, _ = env.reset(seed=0)
-    _check_batched_obs(obs, mode)
-    env.action_space.seed(0)
-    for _ in range(2):
-        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
-        _check_batched_obs(obs, mode)
-    assert terminated.shape == (1,) and truncated.shape == (1,)
-
-    # The same env behind CPUGymWrapper: numpy, no batch dimension, inside the observation space.
-    wrapped = CPUGymWrapper(env)
-    obs, _ = wrapped.reset(seed=0)
-    _unbatched_shapes_match(obs, wrapped.observation_space)
-    assert wrapped.observation_space.contains(obs)
-    obs, reward, terminated, truncated, _ = wrapped.step(wrapped.action_space.sample())
-    _unbatched_shapes_match(obs, wrapped.observation_space)
-    assert wrapped.observation_space.contains(obs)
-    assert isinstance(terminated, (bool, np.bool_)) and isinstance(truncated, (bool, np.bool_))
-    if mode == "state":
-        assert obs.shape == (STATE_DIM,) and obs.dtype == np.float32
-    if mode == "rgb":
-        assert obs["sensor_data"]["top"]["rgb"].shape == (SIZE, SIZE, 3)
-        assert obs["extra"]["tcp_pose"].shape == (7,) and obs["extra"]["edge_to_eye_distance_m"].shape == (1,)
-
-
 def test_state_obs_is_the_flattened_state_dict(make_env):
     flat = make_env(obs_mode="state")
     tree = make_env(obs_mode="state_dict")
@@ -398,71 +285,6 @@ def test_default_control_mode_per_stage(make_env, stage, mode, dim):
     env = make_env(obs_mode="state", stage=stage)
     assert env.unwrapped.control_mode == mode
     assert env.action_space.shape == (dim,)
-
-
-# --------------------------------------------------------------------------------------------- determinism
-@pytest.mark.parametrize("mode", ["state", "rgb"])
-def test_seeded_reset_reproduces_obs(make_env, mode):
-    env = make_env(obs_mode=mode)
-    a, _ = env.reset(seed=2000)
-    env.step(env.action_space.sample())
-    b, _ = env.reset(seed=2000)
-    _assert_same_tree(a, b)
-    c, _ = env.reset(seed=2001)
-    if mode == "state":
-        assert not torch.equal(a, c)  # the seed matters
-    else:
-        assert not torch.equal(a["sensor_data"]["top"]["rgb"], c["sensor_data"]["top"]["rgb"])
-
-
-def test_seeded_action_sequence_reproduces_obs(make_env):
-    env = make_env(obs_mode="state")
-
-    def rollout(seed):
-        obs, _ = env.reset(seed=seed)
-        env.action_space.seed(seed)
-        out = [obs]
-        for _ in range(10):
-            out.append(env.step(env.action_space.sample())[0])
-        return torch.cat(out)
-
-    first, second = rollout(7), rollout(7)
-    assert torch.equal(first, second)
-    assert not torch.equal(first[1:] - first[:1], torch.zeros_like(first[1:]))  # the tool did move
-    assert not torch.equal(first, rollout(8))
-
-
-@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
-def test_non_finite_action_raises(make_env, bad):
-    env = make_env(obs_mode="state")
-    u = env.unwrapped
-    env.reset(seed=0)
-    q0 = u.agent.robot.get_qpos().clone()
-    action = np.zeros(env.action_space.shape, dtype=np.float32)
-    action[1] = bad
-    with pytest.raises(ValueError, match="NaN or infinite"):
-        env.step(action)
-    assert torch.equal(u.agent.robot.get_qpos(), q0)  # rejected before anything moved
-
-
-def test_state_dict_round_trip(make_env):
-    env = make_env(obs_mode="state")
-    u = env.unwrapped
-    env.reset(seed=5)
-    env.action_space.seed(5)
-    actions = [env.action_space.sample() for _ in range(8)]
-    for a in actions[:2]:
-        env.step(a)
-    snapshot = u.get_state_dict()
-    obs_then = u.get_obs()
-    future = [env.step(a)[0] for a in actions[2:]]
-    assert not torch.allclose(future[-1], obs_then)
-    u.set_state_dict(snapshot)
-    _assert_same_tree(u.get_obs(), obs_then, exact=False)
-    # Stepping on from the restored state repeats the same future.
-    again = [env.step(a)[0] for a in actions[2:]]
-    for x, y in zip(future, again):
-        assert torch.allclose(x, y, atol=1e-6)
 
 
 # --------------------------------------------------------------------------------------------- arguments

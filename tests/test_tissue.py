@@ -178,3 +178,4 @@ def test_reset_clears_only_the_given_environments():
     model.reset(torch.tensor([1]))
     assert int(model.removed[1].abs().sum()) == 0 and int(model.cut_count[1].sum()) == 0
     assert int(model.cut_count[0].sum()) > 0 and torch.equal(model.removed[0], model.removed[2])
+

@@ -1,17 +1,15 @@
-"""The tissue model inside CataractIncision-v1: info, state save/restore, replay, and the wound in the images."""
+"""The tissue model inside CataractIncision-v1: info, state save/restore, and the wound in the images.
+
+Record -> replay of a cut (``--use-env-states`` reproduces the tissue state) is in ``test_conformance.py``.
+"""
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 
 import gymnasium as gym
-import h5py
 import numpy as np
 import pytest
 import torch
-from mani_skill.utils.wrappers import RecordEpisode
 
 import mani_skill_cataract  # noqa: F401
 from mani_skill_cataract.anatomy import Tissue
@@ -132,32 +130,3 @@ def test_a_reset_clears_the_wound(env):
     obs, _ = env.reset(seed=0)
     assert torch.equal(obs["sensor_data"]["top"]["rgb"], obs_clean["sensor_data"]["top"]["rgb"])
     clean.close()
-
-
-def test_recorded_cut_replays_identically_with_env_states(tmp_path):
-    env = RecordEpisode(
-        gym.make(ENV_ID, obs_mode="state", control_mode="pd_ee_delta_pose", render_backend="none", max_episode_steps=20),
-        output_dir=str(tmp_path), trajectory_name="cut", save_video=False, record_env_state=True,
-    )
-    env.reset(seed=0)
-    start_at_temporal_limbus(env)
-    for _ in range(12):
-        env.step(INTO)
-    env.close()
-    meta = json.loads((tmp_path / "cut.json").read_text())
-    meta["env_info"]["env_id"] = f"mani_skill_cataract:{ENV_ID}"
-    (tmp_path / "cut.json").write_text(json.dumps(meta))
-    out = subprocess.run(
-        [sys.executable, "-m", "mani_skill_cataract.tools.replay_trajectory", "--traj-path", str(tmp_path / "cut.h5"),
-         "--use-env-states", "--save-traj", "--allow-failure", "-o", "state", "-b", "physx_cpu"],
-        capture_output=True, text=True,
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    replayed = sorted(p for p in tmp_path.glob("cut.*.h5"))
-    assert replayed, list(tmp_path.iterdir())
-    with h5py.File(tmp_path / "cut.h5") as a, h5py.File(replayed[0]) as b:
-        ra = a["traj_0/env_states/tissue/removed"][()]
-        rb = b["traj_0/env_states/tissue/removed"][()]
-        assert ra.shape == rb.shape and ra.shape[0] == 13
-        assert np.array_equal(ra, rb)
-        assert ra[-1].any() and not ra[0].any()  # it did cut

@@ -17,10 +17,9 @@ import torch
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import Tissue
-from mani_skill_cataract.tissue import wound
 from mani_skill_cataract.tissue.grid import VoxelGrid
 from mani_skill_cataract.tissue.model import TissueModel
-from mani_skill_cataract.tissue.wound import count_components, wound_geometry
+from mani_skill_cataract.tissue.wound import count_openings, wound_geometry
 
 MM = 1e-3
 H = 0.05 * MM
@@ -179,16 +178,11 @@ def test_each_environment_gets_its_own_wound(grid):
     assert float(w["external_width_m"][2]) < BLADE.width_m - 0.5 * MM
 
 
-def test_the_sparse_component_count_matches_the_dense_one(monkeypatch):
-    gen = np.random.default_rng(0)
-    box = gen.random((30, 30, 8)) < 0.08
-    ijk = np.argwhere(box) + np.array([100, 7, 3])
-    dense = count_components(ijk)
-    from scipy import ndimage
-
-    assert dense == ndimage.label(box, structure=np.ones((3, 3, 3)))[1] and dense > 10
-    monkeypatch.setattr(wound, "DENSE_BOX_LIMIT", 0)
-    assert count_components(ijk) == dense
-    # Diagonal neighbours are connected (26-connectivity); a one-voxel gap separates.
-    assert count_components(np.array([[0, 0, 0], [1, 1, 1], [2, 0, 2]])) == 1
-    assert count_components(np.array([[0, 0, 0], [2, 0, 0]])) == 2
+def test_specks_beside_an_opening_are_not_perforations():
+    h = 0.05e-3
+    square = np.argwhere(np.ones((6, 6), dtype=bool)) + 10  # a 0.3 x 0.3 mm opening
+    assert count_openings(square, h) == 1
+    assert count_openings(np.vstack([square, [[10, 18]]]), h) == 1  # a clipped voxel two columns away: no hole
+    assert count_openings(np.vstack([square, square + [0, 9]]), h) == 2  # three columns apart: two holes
+    assert count_openings(np.vstack([square, [[40, 40]]]), h) == 1  # a lone speck far away is no hole either
+    assert count_openings(np.zeros((0, 2), dtype=np.int64), h) == 0

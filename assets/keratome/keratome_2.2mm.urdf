@@ -110,7 +110,7 @@
   </link>
   <link name="shaft">
     <inertial>
-      <origin xyz="0.00356879911 0 0" rpy="0 0 0"/>
+      <origin xyz="0.00556879911 0 0" rpy="0 0 0"/>
       <mass value="0.01"/>
       <inertia ixx="1e-06" ixy="0" ixz="0" iyy="1e-06" iyz="0" izz="1e-06"/>
     </inertial>
@@ -121,7 +121,7 @@
   </link>
   <link name="handle">
     <inertial>
-      <origin xyz="0.0155687991 0 0" rpy="0 0 0"/>
+      <origin xyz="0.0175687991 0 0" rpy="0 0 0"/>
       <mass value="0.01"/>
       <inertia ixx="1e-06" ixy="0" ixz="0" iyy="1e-06" iyz="0" izz="1e-06"/>
     </inertial>
@@ -138,11 +138,11 @@
   <joint name="shaft_fixed" type="fixed">
     <parent link="blade_tip"/>
     <child link="shaft"/>
-    <origin xyz="-0.00356879911 0 0" rpy="0 0 0"/>
+    <origin xyz="-0.00556879911 0 0" rpy="0 0 0"/>
   </joint>
   <joint name="handle_fixed" type="fixed">
     <parent link="blade_tip"/>
     <child link="handle"/>
-    <origin xyz="-0.0155687991 0 0" rpy="0 0 0"/>
+    <origin xyz="-0.0175687991 0 0" rpy="0 0 0"/>
   </joint>
 </robot>

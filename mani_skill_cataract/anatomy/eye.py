@@ -1,6 +1,7 @@
 """The eye of a running environment: its dimensions, derived geometry, and queries on world points."""
 from __future__ import annotations
 
+from functools import cached_property
 from pathlib import Path
 from typing import Sequence
 
@@ -11,6 +12,8 @@ from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.tissue import tissue_at
 from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir, cache_key, cached_folder
+
+PROFILE_SAMPLES = 1025  # the posterior corneal profile's table: ~6 um apart, interpolation error well under 1 um
 
 
 class Eye:
@@ -41,6 +44,44 @@ class Eye:
     def limbus_radius_m(self) -> torch.Tensor:
         """(B,) radius of the clear cornea, where the limbus begins (half the HVID)."""
         return self.geometry.r_l
+
+    @cached_property
+    def _posterior_table(self) -> torch.Tensor:
+        """(B, PROFILE_SAMPLES) z of the posterior corneal surface at radii evenly spaced over [0, r_l]."""
+        u = torch.linspace(0.0, 1.0, PROFILE_SAMPLES, dtype=self.geometry.R_g.dtype, device=self.geometry.device)
+        return self.geometry.cornea_posterior_z(self.geometry.r_l[:, None] * u)
+
+    def cornea_posterior_z_m(self, r_m: torch.Tensor) -> torch.Tensor:
+        """(B,) z of the posterior corneal surface at radii ``r_m`` (B,), clamped to [0, r_l].
+
+        Interpolated in a per-eye table: the exact solve (:meth:`EyeGeometry.cornea_posterior_z`) bisects, too slow
+        for every step.
+        """
+        table = self._posterior_table
+        x = torch.clamp(r_m.to(table.dtype) / self.geometry.r_l, 0.0, 1.0) * (PROFILE_SAMPLES - 1)
+        i = torch.clamp(torch.floor(x).long(), max=PROFILE_SAMPLES - 2)
+        f = x - i
+        rows = torch.arange(len(table), device=table.device)
+        return table[rows, i] * (1 - f) + table[rows, i + 1] * f
+
+    def cornea_anterior_z_m(self, r_m: torch.Tensor) -> torch.Tensor:
+        """z of the anterior corneal sphere at radii ``r_m`` (B, ...) (inside the limbus: the corneal surface)."""
+        g = self.geometry
+        r = r_m.to(g.R_a.dtype)
+        return g._b(g.z_ca, r) + torch.sqrt(torch.clamp(g._b(g.R_a, r) ** 2 - r**2, min=0.0))
+
+    @cached_property
+    def cornea_center_m(self) -> torch.Tensor:
+        """(B, 3) the cornea's geometric centre: the centroid of its solid (on the optical axis)."""
+        g = self.geometry
+        u = torch.linspace(0.0, 1.0, PROFILE_SAMPLES, dtype=g.R_g.dtype, device=g.device)
+        r = g.r_l[:, None] * u
+        top, bottom = self.cornea_anterior_z_m(r), self._posterior_table
+        weight = r * (top - bottom)  # volume of the ring at radius r, per unit radius (up to 2 pi)
+        z = (weight * (top + bottom) / 2).sum(1) / weight.sum(1)
+        out = torch.zeros(g.batch_size, 3, dtype=torch.float32, device=g.device)
+        out[:, 2] = z.to(torch.float32)
+        return out
 
     def tissue_at(self, points_m: torch.Tensor) -> torch.Tensor:
         """Labels (uint8, values of :class:`~mani_skill_cataract.anatomy.Tissue`) of world points.

@@ -19,7 +19,8 @@ Keyword arguments (beyond ManiSkill's):
   reconfiguration (seeded by the reset seed); with one env ``reconfiguration_freq`` defaults to 1, i.e. a new
   eye every episode. Meshes and voxel grids of eyes other than the default are generated once and cached.
 - ``voxel_size_m``: edge of the soft tissue model's voxels (default 0.05 mm; the reference paper used 0.01 mm;
-  ``None`` switches the model off). ``tear_threshold_m3``: per-tissue overrides of the tearing thresholds.
+  ``None`` switches the model off, and with it the task: the reward mode must then be ``"none"``, its default).
+  ``tear_threshold_m3``: per-tissue overrides of the tearing thresholds.
 
 Tissue (see :mod:`mani_skill_cataract.tissue`): each step the blade's sharp edges cut the voxels they sweep and
 its blunt parts press on intact tissue, tearing it past a threshold. ``info`` holds, per tissue label (columns
@@ -31,13 +32,46 @@ Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternio
 ``edge_to_eye_distance_m`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
 negative once the edge is in tissue; the paper's proximity input).
 
-Only reward mode ``"none"`` exists until the task's semantics (reward, success, failure) are defined.
+Task (the reference paper's, see the brief): cut a complete clear corneal incision.
+
+- Correct tissue: the corneal layers inside the limbus. Wrong tissue (:data:`WRONG_TISSUES`): sclera, vessels,
+  iris, lens capsule, lens, optic nerve, and in the low-poly stage the limbus too.
+- The incision is **opened** when the internal opening (into the anterior chamber) is at least
+  ``OPENED_WIDTH_FRACTION`` = 80 % of the blade's width wide. The only way to the posterior corneal surface is
+  through the cornea from outside (the blade starts outside the eye; any other route cuts wrong tissue or, in the
+  high-poly stage, the limbus), so an opened wound is a continuous one.
+- ``success``: low poly (lenient): opened, no wrong tissue cut or torn. High poly: opened, then the blade
+  withdrawn out of the eye (its edge outside the surface: the incision's last step), no wrong tissue and no
+  technique flag raised (:mod:`mani_skill_cataract.technique`). ``fail``: wrong tissue cut or torn, or (high poly)
+  a terminal flag (``technique_rules["terminal_flags"]``). ``terminated = success | fail``.
+- Reward modes: ``dense`` (the paper's equation): ``reward_success`` while successful; ``reward_fail`` on failure;
+  else ``reward_correct`` in a step whose edge cuts correct tissue before the wound is opened; otherwise
+  ``-reward_time_penalty + reward_distance_per_mm * delta_d`` with ``delta_d`` (mm) the decrease of the blade tip's
+  distance to the cornea's geometric centre (the centroid of its solid). High poly: minus
+  ``reward_technique_penalty`` for each technique flag raised this step. ``normalized_dense``: dense divided by
+  its largest possible magnitude (:attr:`CataractIncisionEnv.reward_scale`), so in [-1, 1]. ``sparse``: success
+  minus fail. ``none``. The defaults make success dominate any shaping an episode can collect: 200 steps of
+  correct cuts give at most 200 * 0.05 = 10 < 20, approaching from 15 mm away 1.5; the time penalty makes
+  hovering cost; failure costs as much as success earns, so a timeout (at worst -2) beats a failure. Every
+  constant is a gym.make kwarg registered with its default, so trajectory files record them.
+- Sectors (:mod:`mani_skill_cataract.sectors`): ``target_sector`` is one sector (index 0-5 or name), a list to
+  draw from per episode (seeded, kept in the env state), or None (all six); ``sector_layout`` ``"symmetric"`` or
+  ``"paper"``; ``observe_target=True`` adds its one-hot (6) to ``obs["extra"]["target_sector"]``.
+
+``info`` keys (batched tensors): ``success``, ``fail``, ``stage`` (index into ``STAGES``), ``sector`` and
+``half`` of the wound (-1 before there is one; the wound's measures read 0 then), ``target_sector``, ``in_target_sector``, ``incision_opened``,
+the wound in mm and degrees (``wound_phi_deg``: clock angle of the external opening's centre;
+``entry_inside_limbus_mm``: its distance inside the limbus's front edge; ``external_width_mm``,
+``internal_width_mm``, ``tunnel_length_mm``, ``chamber_depth_mm``: deepest tip position below the posterior
+cornea so far; ``perforations``; ``blade_angle_deg``: blade plane to iris plane now), the technique flags
+``technique_<flag>`` (raised so far; all False in the low-poly stage) and the tissue counts above.
 """
 from __future__ import annotations
 
 import math
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import sapien
 import torch
@@ -52,12 +86,15 @@ from mani_skill_cataract.agents.keratome import CONTROL_MODES, Keratome, keratom
 from mani_skill_cataract.anatomy import Eye, EyeParams, Tissue
 from mani_skill_cataract.anatomy.eye import mesh_dir
 from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS_APPEARANCE, RENDER_MESH, RENDERED_PARTS, STAGES
+from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
+from mani_skill_cataract.sectors import NO_SECTOR, SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
+from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
-from mani_skill_cataract.tissue.wound import wound_geometry
+from mani_skill_cataract.tissue.wound import measure_openings, surface_voxels, wound_geometry
 
 # Default control mode per stage: the low-poly stage has fewer degrees of freedom (the paper's curriculum).
 STAGE_CONTROL_MODE = {"low_poly": "pd_ee_delta_pos", "high_poly": "pd_ee_delta_pose"}
@@ -71,6 +108,20 @@ START_PITCH_RAD = (math.radians(10.0), math.radians(35.0))
 START_ROLL_RAD = math.radians(10.0)
 EDGE_SAMPLES_PER_EDGE = 9
 DEFAULT_VOXEL_SIZE_M = 0.05e-3
+OPENED_WIDTH_FRACTION = 0.8  # the internal opening's width, as a fraction of the blade's, that completes the cut
+
+_WRONG_HIGH = (Tissue.SCLERA, Tissue.VEIN, Tissue.ARTERY, Tissue.IRIS, Tissue.LENS_CAPSULE, Tissue.LENS, Tissue.OPTIC_NERVE)
+WRONG_TISSUES = {"high_poly": _WRONG_HIGH, "low_poly": _WRONG_HIGH + (Tissue.LIMBUS,)}
+
+# The reward's constants (see the module docstring): registered as kwargs so that trajectory files record them.
+DEFAULT_REWARD = dict(
+    reward_correct=0.05,
+    reward_success=20.0,
+    reward_fail=-20.0,
+    reward_time_penalty=0.01,
+    reward_distance_per_mm=0.1,
+    reward_technique_penalty=2.0,
+)
 
 
 def _needs_rendering(obs_mode: str | None) -> bool:
@@ -80,12 +131,12 @@ def _needs_rendering(obs_mode: str | None) -> bool:
     return any(k in obs_mode for k in ("rgb", "depth", "segmentation", "pointcloud", "sensor_data", "normal", "albedo", "position"))
 
 
-@register_env("CataractIncision-v1", max_episode_steps=200)
+@register_env("CataractIncision-v1", max_episode_steps=200, technique_rules=TechniqueRules().to_dict(), **DEFAULT_REWARD)
 class CataractIncisionEnv(BaseEnv):
     """Cataract-surgery incision with a keratome (see the module docstring for arguments and frames)."""
 
     SUPPORTED_ROBOTS = ["keratome", "keratome_2.4mm", "keratome_2.2mm"]
-    SUPPORTED_REWARD_MODES = ["none"]
+    SUPPORTED_REWARD_MODES = ["dense", "normalized_dense", "sparse", "none"]
     agent: Keratome
 
     def __init__(
@@ -97,6 +148,16 @@ class CataractIncisionEnv(BaseEnv):
         randomize_anatomy: bool = False,
         voxel_size_m: float | None = DEFAULT_VOXEL_SIZE_M,
         tear_threshold_m3: dict | None = None,
+        target_sector: int | str | list | None = None,
+        sector_layout: str = "symmetric",
+        observe_target: bool = False,
+        technique_rules: dict | None = None,
+        reward_correct: float = DEFAULT_REWARD["reward_correct"],
+        reward_success: float = DEFAULT_REWARD["reward_success"],
+        reward_fail: float = DEFAULT_REWARD["reward_fail"],
+        reward_time_penalty: float = DEFAULT_REWARD["reward_time_penalty"],
+        reward_distance_per_mm: float = DEFAULT_REWARD["reward_distance_per_mm"],
+        reward_technique_penalty: float = DEFAULT_REWARD["reward_technique_penalty"],
         robot_uids: str | None = None,
         control_mode: str | None = None,
         render_backend: str = "gpu",
@@ -131,6 +192,27 @@ class CataractIncisionEnv(BaseEnv):
         self.voxel_size_m = None if voxel_size_m is None else check_voxel_size(voxel_size_m)
         self.tear_threshold_m3 = {Tissue[k] if isinstance(k, str) else Tissue(k): float(v) for k, v in (tear_threshold_m3 or {}).items()}
         self.tissue: TissueModel | None = None
+        self.target_sectors = check_sectors(target_sector)
+        self.sector_layout = SectorLayout.named(sector_layout)
+        self.observe_target = bool(observe_target)
+        self.technique_rules = TechniqueRules.from_kwargs(technique_rules)
+        self.reward_params = {}
+        for name, value in dict(
+            reward_correct=reward_correct, reward_success=reward_success, reward_fail=reward_fail,
+            reward_time_penalty=reward_time_penalty, reward_distance_per_mm=reward_distance_per_mm,
+            reward_technique_penalty=reward_technique_penalty,
+        ).items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name}={value!r} is not accepted; give a finite number")
+            self.reward_params[name] = float(value)
+        reward_mode = kwargs.get("reward_mode") or (args[2] if len(args) > 2 else None)
+        if self.voxel_size_m is None and reward_mode is None:
+            kwargs["reward_mode"] = reward_mode = "none"  # the scene alone: nothing to reward
+        if self.voxel_size_m is None and reward_mode != "none":
+            raise ValueError(
+                f"reward_mode={reward_mode!r} needs the tissue model (success, failure and reward are measured on "
+                "it): give a voxel_size_m, or use reward_mode='none' with voxel_size_m=None"
+            )
         # Cameras aim a little below the apex, at the limbus's height, so cornea and limbus sit mid-frame.
         self._view_target = np.array([0.0, 0.0, float(Eye([self.default_eye_params]).apex_m[0, 2]) - 1.5e-3])
         render_backend = select_render_backend(render_backend)
@@ -219,6 +301,7 @@ class CataractIncisionEnv(BaseEnv):
                 )
             grid = grid_for_eye(params[0], self.voxel_size_m, device=self.device, cache=not self.randomize_anatomy)
             self.tissue = TissueModel(grid, self.agent.blade, self.num_envs, self.device, self.tear_threshold_m3)
+            self._allocate_task_state()
             if self._render_device is not None:
                 self._build_wound_tiles(params[0], grid)
         if self.render_mode is not None and not self.gpu_sim_enabled:
@@ -345,18 +428,21 @@ class CataractIncisionEnv(BaseEnv):
         """
         b = len(env_idx)
         dev = self.device
-        u = lambda lo, hi: lo + (hi - lo) * torch.rand(b, device=dev)  # noqa: E731
-        r = START_RADIUS_M * torch.sqrt(torch.rand(b, device=dev))
-        phi = u(-math.pi, math.pi)
+        # Drawn from ManiSkill's per-sub-scene episode RNGs, not torch's global one: those are seeded by a seeded
+        # reset and carried on by the unseeded ones after it (auto-resets), so whole runs repeat from one seed.
+        draws = torch.as_tensor(self._batched_episode_rng[env_idx.cpu().numpy()].rand(7), dtype=torch.float32, device=dev)
+        u = lambda k, lo, hi: lo + (hi - lo) * draws[:, k]  # noqa: E731
+        r = START_RADIUS_M * torch.sqrt(draws[:, 0])
+        phi = u(1, -math.pi, math.pi)
         apex_z = self.eye.apex_m[env_idx, 2]
         qpos = torch.stack(
             [
                 r * torch.cos(phi),
                 r * torch.sin(phi),
-                apex_z + u(*START_HEIGHT_ABOVE_APEX_M),
-                u(-math.pi, math.pi),
-                u(*START_PITCH_RAD),
-                u(-START_ROLL_RAD, START_ROLL_RAD),
+                apex_z + u(2, *START_HEIGHT_ABOVE_APEX_M),
+                u(3, -math.pi, math.pi),
+                u(4, *START_PITCH_RAD),
+                u(5, -START_ROLL_RAD, START_ROLL_RAD),
             ],
             dim=1,
         )
@@ -364,9 +450,19 @@ class CataractIncisionEnv(BaseEnv):
         if self.tissue is not None:
             self.tissue.reset(env_idx)
             self._repaint_wound(env_idx.tolist())
+            choices = torch.tensor(self.target_sectors, device=dev)
+            pick = torch.clamp((draws[:, 6] * len(choices)).long(), max=len(choices) - 1)
+            self._target[env_idx] = choices[pick]
+            for x in (self._flags, self._opened, self._new_flags):
+                x[env_idx] = False
+            self._chamber_depth[env_idx] = 0.0
+            self._forget_wound(env_idx)
+            self._measure_wound(env_idx)
 
     def _get_obs_extra(self, info: dict):
         extra = dict(tcp_pose=self.agent.tcp_pose.raw_pose, edge_to_eye_distance_m=self.edge_to_eye_distance()[:, None])
+        if self.observe_target and self.tissue is not None:
+            extra["target_sector"] = torch.nn.functional.one_hot(self._target, len(SECTOR_NAMES)).to(torch.float32)
         if self.tissue is not None and self.obs_mode_struct.use_state:
             # A compact summary, never the grid: voxels removed and stress per tissue, and how deep the tip is.
             extra.update(
@@ -384,11 +480,151 @@ class CataractIncisionEnv(BaseEnv):
     def evaluate(self) -> dict:
         if self.tissue is None:
             return dict()
-        t = self.tissue
-        return dict(
+        t, w, dev = self.tissue, self._wound, self.device
+        removed = t.cut_count + t.torn_count
+        wrong = removed[:, list(WRONG_TISSUES[self.stage])].sum(1) > 0
+        flags = self._flags
+        if self.stage == "low_poly":
+            complete = self._opened.clone()
+        else:
+            complete = self._opened & (self.edge_to_eye_distance() > 0)  # high poly: the blade withdrawn too
+        success = complete & ~wrong & ~flags.any(1)
+        fail = wrong | (flags & self.technique_rules.terminal_mask.to(dev)).any(1)
+        phi = angle_about_axis(w["external_center_m"])
+        sector = self.sector_layout.sector_of(phi)
+        # Measures of a wound that is not there yet read 0 (sector and half read -1 then), not NaN: NaN != NaN
+        # breaks every equality check on info (gymnasium's check_env, replays compared step by step).
+        mm = lambda x: torch.nan_to_num(x * 1e3, nan=0.0).to(torch.float32)  # noqa: E731
+        info = dict(
+            success=success, fail=fail,
+            stage=torch.full((self.num_envs,), STAGES.index(self.stage), dtype=torch.int64, device=dev),
+            sector=sector, half=half_of_sector(sector), target_sector=self._target.clone(),
+            in_target_sector=sector == self._target, incision_opened=self._opened.clone(),
+            wound_phi_deg=torch.nan_to_num(torch.rad2deg(phi), nan=0.0).to(torch.float32),
+            entry_inside_limbus_mm=mm(self._entry_inside_limbus_m()),
+            external_width_mm=mm(w["external_width_m"]), internal_width_mm=mm(w["internal_width_m"]),
+            tunnel_length_mm=mm(w["tunnel_length_m"]), chamber_depth_mm=mm(self._chamber_depth),
+            perforations=w["internal_perforations"].clone(), blade_angle_deg=torch.rad2deg(self._blade_angle()).to(torch.float32),
+        )
+        for i, name in enumerate(TECHNIQUE_FLAGS):
+            info[f"technique_{name}"] = flags[:, i].clone()
+        info.update(
             tissue_cut=t.cut_count.clone(), tissue_torn=t.torn_count.clone(), tissue_cut_step=t.step_cut.clone(),
             tissue_torn_step=t.step_torn.clone(), tissue_stress_m3=t.stress_m3.to(torch.float32),
         )
+        return info
+
+    # ---------------------------------------------------------------------------------------------- reward
+    @property
+    def reward_scale(self) -> float:
+        """The largest magnitude a dense reward step can take: ``normalized_dense`` divides by it."""
+        p = self.reward_params
+        penalty = len(TECHNIQUE_FLAGS) * abs(p["reward_technique_penalty"]) if self.stage == "high_poly" else 0.0
+        # The tip moves at most one step's translation (per axis) per step; rotations turn about the tip.
+        d_mm = math.sqrt(3) * self.agent.MAX_STEP_TRANSLATION_M * 1e3
+        shaping = abs(p["reward_time_penalty"]) + abs(p["reward_distance_per_mm"]) * d_mm
+        return max(abs(p["reward_success"]), abs(p["reward_fail"]) + penalty, abs(p["reward_correct"]) + penalty, shaping + penalty)
+
+    def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        p, t = self.reward_params, self.tissue
+        correct = (t.step_cut[:, list(CORNEA_LAYERS)].sum(1) > 0) & ~self._opened
+        centre = self.eye.cornea_center_m
+        delta_d_mm = 1e3 * ((self._tcp_before[:, :3] - centre).norm(dim=1) - (self.agent.tcp_pose.p - centre).norm(dim=1))
+        shaping = -p["reward_time_penalty"] + p["reward_distance_per_mm"] * delta_d_mm
+        reward = torch.where(correct, torch.full_like(shaping, p["reward_correct"]), shaping)
+        reward = torch.where(info["fail"], torch.full_like(reward, p["reward_fail"]), reward)
+        reward = torch.where(info["success"], torch.full_like(reward, p["reward_success"]), reward)
+        if self.stage == "high_poly":
+            reward = reward - p["reward_technique_penalty"] * self._new_flags.sum(1)
+        return reward
+
+    def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return self.compute_dense_reward(obs, action, info) / self.reward_scale
+
+    # ---------------------------------------------------------------------------------------------- incision
+    def _allocate_task_state(self) -> None:
+        B, dev = self.num_envs, self.device
+        self._target = torch.zeros(B, dtype=torch.int64, device=dev)
+        self._flags = torch.zeros(B, len(TECHNIQUE_FLAGS), dtype=torch.bool, device=dev)  # raised so far
+        self._new_flags = torch.zeros_like(self._flags)  # raised this step (reward)
+        self._opened = torch.zeros(B, dtype=torch.bool, device=dev)
+        self._chamber_depth = torch.zeros(B, dtype=torch.float32, device=dev)  # deepest so far (m)
+        # The openings' voxels (removed corneal surface voxels), collected as steps remove them: measuring the
+        # wound then never revisits the whole cut.
+        empty = surface_voxels(self.tissue, *self.tissue.removed_pairs(torch.zeros(0, dtype=torch.int64)))
+        self._surface = dict(empty)
+        self._wound = measure_openings(self.tissue.grid, empty, B)
+
+    def _forget_wound(self, envs: torch.Tensor) -> None:
+        """Drop the collected opening voxels of ``envs`` (reset, or about to be restored)."""
+        for name, (env, ijk) in self._surface.items():
+            keep = ~torch.isin(env, envs)
+            self._surface[name] = (env[keep], ijk[keep])
+
+    def _add_wound(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+        """Collect the opening voxels among removed voxels (env, ids); returns the envs whose openings grew."""
+        new = surface_voxels(self.tissue, env, ids)
+        for name, (e, ijk) in new.items():
+            old_e, old_ijk = self._surface[name]
+            self._surface[name] = (torch.cat([old_e, e]), torch.cat([old_ijk, ijk]))
+        return torch.unique(torch.cat([e for e, _ in new.values()]))
+
+    def _measure_wound(self, envs: torch.Tensor) -> None:
+        """Re-measure the wound of ``envs`` from their opening voxels; the other envs keep their values."""
+        envs = torch.unique(torch.as_tensor(envs, dtype=torch.int64, device=self.device))
+        if not envs.numel():
+            return
+        subset = {}
+        for name, (env, ijk) in self._surface.items():
+            sel = torch.isin(env, envs)
+            subset[name] = (torch.searchsorted(envs, env[sel]), ijk[sel])
+        for k, v in measure_openings(self.tissue.grid, subset, len(envs)).items():
+            self._wound[k][envs] = v
+
+    def _entry_inside_limbus_m(self) -> torch.Tensor:
+        return self.eye.limbus_radius_m.to(torch.float32) - self._wound["external_center_m"][:, :2].norm(dim=1)
+
+    def _blade_angle(self) -> torch.Tensor:
+        """(B,) angle (rad) between the blade's plane and the iris plane: that of its face normal to the axis."""
+        w, x, y, _ = self.agent.tcp_pose.q.unbind(-1)
+        normal_z = 1 - 2 * (x * x + y * y)  # z component of the tool's +z axis (the face normal) in the world
+        return torch.acos(torch.clamp(normal_z.abs(), max=1.0))
+
+    def _tip_in_eye(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,) bool: the tip is in the cornea; (B,) m: its depth below the posterior cornea (0 unless inside it)."""
+        p = self.agent.tcp_pose.p
+        r = p[:, :2].norm(dim=1)
+        z = p[:, 2].to(torch.float64)
+        under = r < self.eye.limbus_radius_m
+        posterior = self.eye.cornea_posterior_z_m(r)
+        in_cornea = under & (z <= self.eye.cornea_anterior_z_m(r)) & (z >= posterior)
+        in_chamber = under & (z < posterior) & (self.eye.surface_distance_m(p[:, None])[:, 0] < 0)
+        return in_cornea, torch.where(in_chamber, posterior - z, torch.zeros_like(z)).to(torch.float32)
+
+    def _update_incision(self) -> None:
+        """After the tissue step: re-measure changed wounds, latch the opening, check the technique rules."""
+        t = self.tissue
+        env, ids = t.step_removed()
+        if ids.numel():
+            self._measure_wound(self._add_wound(env, ids))
+        w = self._wound
+        width = self.agent.blade.width_m
+        self._opened |= w["internal_width_m"] >= OPENED_WIDTH_FRACTION * width
+        in_cornea, depth = self._tip_in_eye()
+        self._chamber_depth = torch.maximum(self._chamber_depth, depth)
+        if self.stage == "low_poly":
+            return  # lenient: no technique rules
+        now = self.technique_rules.violations(
+            entry_inside_limbus_m=self._entry_inside_limbus_m(),
+            limbus_cut=(t.cut_count + t.torn_count)[:, int(Tissue.LIMBUS)],
+            opened=self._opened, withdrawn=self._opened & (self.edge_to_eye_distance() > 0), tunnel_length_m=w["tunnel_length_m"],
+            external_width_m=w["external_width_m"], internal_width_m=w["internal_width_m"],
+            blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_rad=self._blade_angle(),
+            tip_in_cornea=in_cornea, perforations=w["internal_perforations"], chamber_depth_m=self._chamber_depth,
+            torn=t.torn_count.sum(1),
+        )
+        self._new_flags = now & ~self._flags
+        self._flags |= now
 
     # ---------------------------------------------------------------------------------------------- tissue
     def wound_geometry(self) -> dict[str, torch.Tensor]:
@@ -406,6 +642,7 @@ class CataractIncisionEnv(BaseEnv):
             if self.gpu_sim_enabled:
                 self.scene._gpu_fetch_all()  # ManiSkill fetches only after this hook
             self.tissue.step(self._tcp_before, self.agent.tcp_pose.raw_pose)
+            self._update_incision()
             if self._render_device is not None:
                 env, ids = self.tissue.step_removed()
                 for e in torch.unique(env).tolist():
@@ -419,11 +656,17 @@ class CataractIncisionEnv(BaseEnv):
             t = self.tissue
             # int16 halves of the bit words: exact in the float32 of get_state()'s flat vector.
             state["tissue"] = dict(removed=t.removed.clone().view(torch.int16), cut=t.cut_count.clone(), torn=t.torn_count.clone())
+            # Per-episode task state: the surgeon's target (drawn at reset, which replays skip) and what the
+            # incision has done so far.
+            state["task"] = dict(
+                target_sector=self._target[:, None].clone(), flags=self._flags.to(torch.int16),
+                opened=self._opened[:, None].to(torch.int16), chamber_depth_m=self._chamber_depth[:, None].clone(),
+            )
         return state
 
     def set_state_dict(self, state: dict, env_idx: torch.Tensor | None = None):
-        tissue = state.get("tissue")
-        super().set_state_dict({k: v for k, v in state.items() if k != "tissue"}, env_idx)
+        tissue, task = state.get("tissue"), state.get("task")
+        super().set_state_dict({k: v for k, v in state.items() if k not in ("tissue", "task")}, env_idx)
         if self.tissue is None or tissue is None:
             return
         idx = slice(None) if env_idx is None else env_idx
@@ -437,9 +680,19 @@ class CataractIncisionEnv(BaseEnv):
         t.removed[idx] = rows(tissue["removed"], torch.int16).view(torch.int32)
         t.cut_count[idx] = rows(tissue["cut"], torch.int64)
         t.torn_count[idx] = rows(tissue["torn"], torch.int64)
-        for x in (t.step_cut, t.step_torn, t.stress_m3):
+        for x in (t.step_cut, t.step_torn, t.stress_m3, self._new_flags):
             x[idx] = 0
-        self._repaint_wound(range(self.num_envs) if env_idx is None else torch.as_tensor(env_idx).tolist())
+        envs = torch.arange(self.num_envs) if env_idx is None else torch.as_tensor(env_idx)
+        self._repaint_wound(envs.tolist())
+        envs = envs.to(self.device)
+        self._forget_wound(envs)
+        self._add_wound(*t.removed_pairs(envs))
+        self._measure_wound(envs)
+        if task is not None:
+            self._target[idx] = rows(task["target_sector"], torch.int64)[:, 0]
+            self._flags[idx] = rows(task["flags"], torch.int16).bool()
+            self._opened[idx] = rows(task["opened"], torch.int16)[:, 0].bool()
+            self._chamber_depth[idx] = torch.as_tensor(task["chamber_depth_m"], device=self.device).reshape(-1).to(torch.float32)
 
     def set_state(self, state, env_idx: torch.Tensor | None = None):
         """Set the state from get_state()'s flat vector, tissue included.
@@ -467,6 +720,13 @@ class CataractIncisionEnv(BaseEnv):
         if start != state.shape[-1]:
             raise ValueError(f"state has {state.shape[-1]} values per env; this env's state has {start}")
         self.set_state_dict(state_dict, env_idx)
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            # gymnasium's contract (check_env, env.np_random): a seeded reset seeds np_random. BaseEnv.reset
+            # keeps its own RNGs and never calls gym.Env.reset.
+            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(int(np.ravel(seed)[0]))
+        return super().reset(seed=seed, options=options)
 
     def step(self, action):
         if action is not None and not isinstance(action, dict):

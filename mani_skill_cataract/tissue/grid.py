@@ -5,12 +5,15 @@ through the iris to the front of the lens. Only solid tissue is stored (fluids a
 runs: along each vertical column of voxels, consecutive voxels of one tissue form a run. Every stored voxel has
 an id, contiguous within a run, so per-environment state is one bit per id. The tissue is a thin shell, so this
 is small: at 0.05 mm the default eye has 1.9M tissue voxels (0.23 MB of bits per environment), at 0.01 mm 242M
-(29 MB per environment; the runs, shared by all environments, take 149 MB). Measured by benchmarks/tissue_step.py.
+(29 MB per environment; the runs and their column index, shared by all environments, take 160 MB). Measured by
+benchmarks/tissue_step.py.
 """
 from __future__ import annotations
 
+import copy
+import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -26,6 +29,28 @@ VESSEL_MARGIN_M = 0.12e-3  # vessels stand this far above the globe's surface at
 MIN_VOXEL_SIZE_M = 0.005e-3
 MAX_VOXEL_SIZE_M = 0.2e-3  # coarser leaves the cornea fewer than three voxels thick
 STATE_BYTES_LIMIT = 64 * 2**20  # per environment (issue: 0.01 mm must fit in 64 MB)
+
+
+def single_threaded_on_cpu(method):
+    """Run a method of an object with a ``device`` on one torch thread when that device is the CPU.
+
+    The tensors of a step or a query are small (thousands of elements): torch's thread pool only adds latency,
+    and next to PhysX's worker threads a lot of it (on 2 cores a model step took 66 ms instead of 6, and a
+    query of the removed voxels 29 ms instead of 1).
+    """
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        threads = torch.get_num_threads()
+        if self.device.type != "cpu" or threads == 1:
+            return method(self, *args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+
+    return wrapper
 
 
 def check_voxel_size(voxel_size_m: float) -> float:
@@ -48,6 +73,10 @@ class VoxelGrid:
 
     Voxel (i, j, k) spans ``origin_m + [i, i+1) x [j, j+1) x [k, k+1) * voxel_size_m``. Column ``c = i * ny + j``.
     Runs are sorted by ``key = c * nz + k0``; run ``r`` holds ids ``id0[r] .. id0[r] + length[r] - 1``.
+
+    Lookups go through a per-column index (``col_run``: the column's first run) and a few fixed binary-search
+    steps within the column (columns hold few runs): a search over all runs cost ~0.1 us a point, most of a
+    model step. The index is derived from the runs, not stored.
     """
 
     voxel_size_m: float
@@ -57,6 +86,23 @@ class VoxelGrid:
     run_length: torch.Tensor  # (R,) int32
     run_label: torch.Tensor  # (R,) uint8
     run_id0: torch.Tensor  # (R,) int64
+    col_run: torch.Tensor = field(init=False, repr=False, compare=False)  # (nx * ny,) int32
+    key_weights: torch.Tensor = field(init=False, repr=False, compare=False)  # (3,) float64: (ny nz, nz, 1)
+
+    def __post_init__(self):
+        nx, ny, nz = self.shape
+        if len(self.run_key) >= 2**31:
+            raise ValueError(f"{len(self.run_key)} runs overflow the int32 column index")
+        per_col = torch.bincount(self.run_key // nz, minlength=nx * ny)
+        # A column's first run; an empty column's is the next run (or the last one), whose range never holds it.
+        first = torch.cumsum(per_col, 0) - per_col
+        self._last_run = max(len(self.run_key) - 1, 0)
+        self.col_run = first.clamp(max=self._last_run).to(torch.int32)
+        most = int(per_col.max())
+        # Search steps (..., 2, 1) that reach any of a column's runs from its first.
+        self._steps = [1 << b for b in reversed(range(max(most - 1, 0).bit_length()))]
+        self._shape_f = torch.tensor(self.shape, dtype=torch.float64, device=self.run_key.device)
+        self.key_weights = torch.tensor([ny * nz, nz, 1], dtype=torch.float64, device=self.run_key.device)
 
     @property
     def num_voxels(self) -> int:
@@ -74,35 +120,60 @@ class VoxelGrid:
     @property
     def static_bytes(self) -> int:
         """Memory of the runs (shared by all environments)."""
-        return sum(t.numel() * t.element_size() for t in (self.run_key, self.run_length, self.run_label, self.run_id0))
+        runs = (self.run_key, self.run_length, self.run_label, self.run_id0, self.col_run)
+        return sum(t.numel() * t.element_size() for t in runs)
 
     def to(self, device) -> "VoxelGrid":
-        return VoxelGrid(
-            self.voxel_size_m, self.origin_m.to(device), self.shape, self.run_key.to(device),
-            self.run_length.to(device), self.run_label.to(device), self.run_id0.to(device),
-        )
+        moved = copy.copy(self)  # the index moves with the runs rather than being rebuilt
+        for name in ("origin_m", "run_key", "run_length", "run_label", "run_id0", "col_run", "_shape_f", "key_weights"):
+            setattr(moved, name, getattr(self, name).to(device))
+        return moved
 
     # ------------------------------------------------------------------------------------------- queries
+    @single_threaded_on_cpu
     def lookup(self, points_m: torch.Tensor) -> torch.Tensor:
         """Voxel ids (int64, -1 outside the stored tissue) of world points (..., 3)."""
-        nx, ny, nz = self.shape
-        ijk = torch.floor((points_m.to(torch.float64) - self.origin_m) / self.voxel_size_m).to(torch.int64)
-        i, j, k = ijk.unbind(-1)
-        inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny) & (k >= 0) & (k < nz)
-        key = (i * ny + j) * nz + k
-        run = torch.searchsorted(self.run_key, key.clamp(min=0).reshape(-1), right=True).reshape(key.shape) - 1
-        run_c = run.clamp(min=0)
-        start = self.run_key[run_c]
-        hit = inside & (run >= 0) & (key < start + self.run_length[run_c])
-        return torch.where(hit, self.run_id0[run_c] + (key - start), torch.full_like(key, -1))
+        key = self.keys(points_m)
+        return self.find(key.reshape(-1))[0].view(key.shape)
+
+    def keys(self, points_m: torch.Tensor) -> torch.Tensor:
+        """Voxel keys ``c * nz + k`` (int64; -1 outside the grid's box) of world points (..., 3)."""
+        return self.coord_keys(self.voxel_coords(points_m.to(torch.float64)))
+
+    def voxel_coords(self, points_m: torch.Tensor) -> torch.Tensor:
+        """Voxel indices (i, j, k) of float64 world points (..., 3), as whole numbers (in the box or not)."""
+        return torch.floor((points_m - self.origin_m) / self.voxel_size_m)
+
+    def coord_keys(self, coords: torch.Tensor) -> torch.Tensor:
+        """Voxel keys (int64; -1 outside the grid's box) of :meth:`voxel_coords` (..., 3).
+
+        Inside the box ``coords @ key_weights`` is the key (whole numbers well below 2^53: exact).
+        """
+        inside = ((coords >= 0) & (coords < self._shape_f)).all(-1)
+        return torch.where(inside, coords @ self.key_weights, -1.0).to(torch.int64)
+
+    def find(self, key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Voxel ids (int64, -1 where no stored voxel) and runs (int32) of voxel keys (1-D, from :meth:`keys`).
+
+        The run of a stored voxel is its own, so ``run_label[run]`` is its label (elsewhere it is some run).
+        """
+        run = self.col_run.index_select(0, key.clamp(min=0) // self.shape[2])
+        for step in self._steps:  # to the column's last run that starts at or before the key
+            cand = (run + step).clamp_(max=self._last_run)
+            run = torch.where(self.run_key.index_select(0, cand) <= key, cand, run)
+        offset = key - self.run_key.index_select(0, run)
+        hit = (offset >= 0) & (offset < self.run_length.index_select(0, run))
+        return torch.where(hit, self.run_id0.index_select(0, run) + offset, -1), run
 
     def _run_of(self, ids: torch.Tensor) -> torch.Tensor:
         return torch.searchsorted(self.run_id0, ids, right=True) - 1
 
+    @single_threaded_on_cpu
     def labels(self, ids: torch.Tensor) -> torch.Tensor:
         """Tissue labels (uint8) of voxel ids (all >= 0)."""
         return self.run_label[self._run_of(ids)]
 
+    @single_threaded_on_cpu
     def indices(self, ids: torch.Tensor) -> torch.Tensor:
         """Voxel indices (i, j, k) (int64, (..., 3)) of voxel ids (all >= 0)."""
         nx, ny, nz = self.shape

@@ -25,9 +25,10 @@ import torch
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy.tissue import Tissue
-from mani_skill_cataract.tissue.grid import VoxelGrid
+from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
 
 NUM_LABELS = len(Tissue)
+LABEL_BITS = (NUM_LABELS - 1).bit_length()
 BLUNT_SPACING_M = 0.1e-3  # blunt parts are sampled this finely (or at the voxel size, if coarser)
 EDGE_CLEARANCE_M = 0.03e-3  # blunt samples keep this far (or a voxel) from the sharp edges
 
@@ -95,31 +96,54 @@ def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.
     )
 
 
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(..., 4) wxyz unit quaternions -> (..., 3, 3)."""
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
+def _quat_matrix_coefficients() -> torch.Tensor:
+    """(4, 4, 3, 3): the rotation matrix's entries minus the identity's, as combinations of q_a q_b (wxyz)."""
+    c = torch.zeros(4, 4, 3, 3, dtype=torch.float64)
+    w, x, y, z = range(4)
+    for (i, j), terms in {
+        (0, 0): [(-2, y, y), (-2, z, z)], (0, 1): [(2, x, y), (-2, w, z)], (0, 2): [(2, x, z), (2, w, y)],
+        (1, 0): [(2, x, y), (2, w, z)], (1, 1): [(-2, x, x), (-2, z, z)], (1, 2): [(2, y, z), (-2, w, x)],
+        (2, 0): [(2, x, z), (-2, w, y)], (2, 1): [(2, y, z), (2, w, x)], (2, 2): [(-2, x, x), (-2, y, y)],
+    }.items():
+        for coef, a, b in terms:
+            c[a, b, i, j] = coef
+    return c
+
+
+_QUAT_COEFFICIENTS = _quat_matrix_coefficients()
+_EYE = torch.eye(3, dtype=torch.float64)
+_FLIP_SECOND = torch.tensor([[1.0], [-1.0]], dtype=torch.float64)
+
+
+def quat_to_matrix(q: torch.Tensor, coef: torch.Tensor | None = None, eye: torch.Tensor | None = None) -> torch.Tensor:
+    """(..., 4) wxyz unit quaternions -> (..., 3, 3); ``coef``/``eye``: the constants on q's device, if at hand.
+
+    One product with constant coefficients instead of some thirty small ops, equal to the usual
+    ``1 - 2 (y y + z z)``, ``2 (x y - w z)``, ... to the bit: each entry sums two products scaled by 2 (exact).
+    """
+    coef = _QUAT_COEFFICIENTS.to(q.device) if coef is None else coef
+    eye = _EYE.to(q.device) if eye is None else eye
+    return torch.tensordot(q.unsqueeze(-1) * q.unsqueeze(-2), coef, dims=2).add_(eye)
 
 
 def slerp(q0: torch.Tensor, q1: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Spherical interpolation of (B, 4) quaternions at fractions t (S,) -> (B, S, 4)."""
-    dot = (q0 * q1).sum(-1, keepdim=True)
-    q1 = torch.where(dot < 0, -q1, q1)
-    dot = dot.abs().clamp(max=1.0)
-    theta = torch.acos(dot)[:, None]  # (B, 1, 1)
-    t = t[None, :, None]
+    dot = (q0 * q1).sum(-1)
+    weights = torch.stack([1 - t, t])[None, :, :, None]
+    theta = torch.acos(dot.abs().clamp(max=1.0))
+    return _slerp(torch.stack([q0, q1], 1), dot, theta, weights, _FLIP_SECOND.to(q0.device))
+
+
+def _slerp(q: torch.Tensor, dot: torch.Tensor, theta: torch.Tensor, weights: torch.Tensor,
+           flip: torch.Tensor) -> torch.Tensor:
+    """:func:`slerp` of the (B, 2, 4) pairs ``q`` given their (B,) dot products, their (B,) half-angles
+    ``acos(|dot|)``, the fractions of each, ``stack([1 - t, t])`` as (1, 2, S, 1), and ``[[1], [-1]]``."""
+    q = q * torch.where(dot[:, None, None] < 0, flip, 1.0)  # the shorter way round
+    theta = theta[:, None, None, None]  # (B, 1, 1, 1)
     sin = torch.sin(theta)
     small = sin < 1e-9
-    w0 = torch.where(small, 1 - t, torch.sin((1 - t) * theta) / torch.where(small, torch.ones_like(sin), sin))
-    w1 = torch.where(small, t, torch.sin(t * theta) / torch.where(small, torch.ones_like(sin), sin))
-    q = w0 * q0[:, None] + w1 * q1[:, None]
+    w = torch.where(small, weights, torch.sin(weights * theta) / torch.where(small, 1.0, sin))
+    q = (w * q.unsqueeze(2)).sum(1)  # w0 q0 + w1 q1
     return q / q.norm(dim=-1, keepdim=True)
 
 
@@ -143,10 +167,27 @@ class TissueModel:
         self.step_cut = torch.zeros_like(self.cut_count)
         self.step_torn = torch.zeros_like(self.cut_count)
         self.stress_m3 = torch.zeros(num_envs, NUM_LABELS, dtype=torch.float64, device=self.device)
-        self._step_removed: list[tuple[torch.Tensor, torch.Tensor]] = []
         self._edge_reach = float(self.samples["edge"].norm(dim=-1).max())
         lo = grid.origin_m.to(self.device)
         self._box = (lo, lo + torch.tensor(grid.shape, dtype=torch.float64, device=self.device) * grid.voxel_size_m)
+        # Made once: a step is bound by its count of small torch calls.
+        self._quat = (_QUAT_COEFFICIENTS.to(self.device), _EYE.to(self.device))
+        self._flip = _FLIP_SECOND.to(self.device)
+        normal = self.samples["edge_normal"]
+        assert not normal[:, 2].any(), "edge normals lie in the blade's plane"  # the step drops their z term
+        self._lead_normal = (normal[:, 0].contiguous(), (-normal[:, 1]).contiguous())
+        self._fractions: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        # A voxel is bit ``env * bits_per_env + id`` of removed.view(-1); the (bit, label) pairs removed are
+        # handled as one int64, ``bit << LABEL_BITS | label``.
+        self._bits_per_env = 32 * grid.state_words
+        masks = [1 << b for b in range(31)] + [-(1 << 31)]  # int32's bits, the sign bit's as two's complement
+        self._bit_masks = torch.tensor(masks, dtype=torch.int32, device=self.device)
+        # Blunt samples of all envs, flat (env-major): the first bit and the (env, label 0) slot of their env.
+        env = torch.arange(num_envs, device=self.device).repeat_interleave(len(self.samples["blunt"]))
+        self._blunt_bit0 = env * self._bits_per_env
+        self._blunt_slot0 = env * NUM_LABELS
+        self._blunt_volume = self.samples["blunt_volume"].repeat(num_envs)
+        self._step_removed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (bit, fresh) of each removal
 
     # ------------------------------------------------------------------------------------------- state
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
@@ -158,103 +199,123 @@ class TissueModel:
         words = self.removed[env, ids >> 5]
         return ((words >> (ids & 31).to(torch.int32)) & 1).bool()
 
-    def _remove(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
-        """Remove the intact voxels among (env, id) pairs; returns the per-env, per-label counts removed."""
-        counts = torch.zeros(self.num_envs, NUM_LABELS, dtype=torch.int64, device=self.device)
-        if ids.numel() == 0:
-            return counts
-        n = self.grid.num_voxels
-        key = torch.unique(env.to(torch.int64) * n + ids)
-        env, ids = key // n, key % n
-        fresh = ~self.is_removed(env, ids)
-        env, ids = env[fresh], ids[fresh]
-        if ids.numel() == 0:
-            return counts
-        self._step_removed.append((env, ids))
-        # Distinct bits of one word add up to their OR (int32 wraps the sign bit as two's complement).
-        word_key = env * self.grid.state_words + (ids >> 5)
-        words, inverse = torch.unique(word_key, return_inverse=True)
-        bits = torch.bitwise_left_shift(torch.ones_like(ids, dtype=torch.int32), (ids & 31).to(torch.int32))
-        mask = torch.zeros(len(words), dtype=torch.int32, device=self.device).scatter_add_(0, inverse, bits)
-        flat = self.removed.view(-1)
-        flat[words] = flat[words] | mask
-        labels = self.grid.labels(ids).to(torch.int64)
-        counts.view(-1).scatter_add_(0, env * NUM_LABELS + labels, torch.ones_like(labels))
-        return counts
+    def _masks(self, bit: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """For 1-D bits of removed.view(-1): their words' indices, their one-bit masks, and whether they are clear."""
+        word, mask = bit >> 5, self._bit_masks.index_select(0, bit & 31)
+        return word, mask, (self.removed.view(-1).index_select(0, word) & mask) == 0
+
+    def _remove(self, code: torch.Tensor, counts: torch.Tensor) -> None:
+        """Remove the intact voxels among ``bit << LABEL_BITS | label`` codes, adding them to ``counts``."""
+        if code.numel() == 0:
+            return
+        code = torch.unique(code)  # a bit always has one label: the codes sort, and repeat, as the bits
+        bit, label = code >> LABEL_BITS, code & (2**LABEL_BITS - 1)
+        word, mask, fresh = self._masks(bit)
+        self._step_removed.append((bit, fresh))
+        # The fresh bits are distinct and not yet set, so adding them is OR-ing them in (int32 wraps the sign
+        # bit); the others add 0.
+        self.removed.view(-1).index_add_(0, word, mask * fresh)
+        counts.view(-1).index_add_(0, bit // self._bits_per_env * NUM_LABELS + label, fresh.to(torch.int64))
 
     # ------------------------------------------------------------------------------------------- stepping
+    @single_threaded_on_cpu
     def step(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
         """Advance the cut state by one control step; poses are (B, 7) world p + wxyz q of the blade tip."""
-        if self.device.type != "cpu":
-            return self._step(pose_before, pose_after)
-        # On the CPU the tensors here are small (thousands of elements): torch's thread pool only adds latency,
-        # and next to PhysX's worker threads a lot of it (a step took 66 ms instead of 6 on 2 cores).
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            return self._step(pose_before, pose_after)
-        finally:
-            torch.set_num_threads(threads)
-
-    def _step(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
-        p0, q0 = pose_before[:, :3].to(torch.float64), pose_before[:, 3:].to(torch.float64)
-        p1, q1 = pose_after[:, :3].to(torch.float64), pose_after[:, 3:].to(torch.float64)
-        edge, normal = self.samples["edge"], self.samples["edge_normal"]
+        # Few ops: a step is bound by its count of torch calls (and at fine voxels by the sweep's points). The
+        # arithmetic on each point is that of the plain per-point formulas to the bit, so that batching and
+        # skipping repeated voxels do not change which voxels are cut or torn.
+        grid, h = self.grid, self.grid.voxel_size_m
+        pose = torch.stack([pose_before, pose_after], 1).to(torch.float64)  # (B, 2, 7)
+        p, q = pose[..., :3], pose[..., 3:]
+        edge = self.samples["edge"]
         self.step_cut.zero_()
         self.step_torn.zero_()
         self.stress_m3.zero_()
         self._step_removed = []
         # No edge point moves farther than the tip's shift plus the turn times the edge's reach from the tip.
-        turn = 2 * torch.acos((q0 * q1).sum(-1).abs().clamp(max=1.0))
-        reach = float(((p1 - p0).norm(dim=-1) + turn * self._edge_reach).amax())
-        ends = torch.stack([p0, p1], 1)[:, :, None] + torch.einsum("bsij,kj->bski", quat_to_matrix(torch.stack([q0, q1], 1)), edge)
-        margin = reach + self.grid.voxel_size_m
+        p0 = p[:, :1, None]  # (B, 1, 1, 3), as the substeps' positions below
+        shift = p[:, 1:, None] - p0
+        dot = (q[:, 0] * q[:, 1]).sum(-1)
+        half_turn = torch.acos(dot.abs().clamp(max=1.0))
+        reach = (shift.norm(dim=-1).view(-1) + half_turn * (2 * self._edge_reach)).amax()  # 2 x: exact
+        ends = p[:, :, None] + edge @ quat_to_matrix(q, *self._quat).transpose(-1, -2)  # (B, 2, K, 3)
+        margin = reach + h
         near = ((ends >= self._box[0] - margin) & (ends <= self._box[1] + margin)).all(-1).any()
-        if not bool(near):
+        reach = torch.where(near, reach, -1.0).item()  # the fast path's one host sync; -1: nowhere near
+        if reach < 0:
             return
-        substeps = max(1, int(math.ceil(reach / (self.grid.voxel_size_m / 2))))
-        t = torch.linspace(0.0, 1.0, substeps + 1, dtype=torch.float64, device=self.device)
-        rot = quat_to_matrix(slerp(q0, q1, t))  # (B, S+1, 3, 3)
-        pos = p0[:, None] + t[None, :, None] * (p1 - p0)[:, None]
-        pts = pos[:, :, None] + torch.einsum("bsij,kj->bski", rot, edge)  # (B, S+1, K, 3)
-        move = pts[:, 1:] - pts[:, :-1]
-        local = torch.einsum("bsji,bskj->bski", rot[:, 1:], move)  # motion in the blade's frame
-        lead = (local * normal).sum(-1)
-        inplane = local[..., :2].norm(dim=-1)
-        cuts = (lead > 0) & (local[..., 2].abs() <= inplane)
-        ids = self.grid.lookup(pts[:, 1:][cuts])  # only where an edge leads
-        env = torch.arange(self.num_envs, device=self.device)[:, None, None].expand_as(cuts)[cuts]
-        hit = ids >= 0
-        self.step_cut += self._remove(env[hit], ids[hit])
+        substeps = max(1, int(math.ceil(reach / (h / 2))))
+        if substeps not in self._fractions:
+            t = torch.linspace(0.0, 1.0, substeps + 1, dtype=torch.float64, device=self.device)
+            self._fractions[substeps] = (t[None, :, None, None], torch.stack([1 - t, t])[None, :, :, None])
+        t, weights = self._fractions[substeps]
+        rot = quat_to_matrix(_slerp(q, dot, half_turn, weights, self._flip), *self._quat)  # (B, S+1, 3, 3)
+        pts = (p0 + t * shift) + edge @ rot.transpose(-1, -2)  # (B, S+1, K, 3)
+        s1, k = pts.shape[1:3]
+        local = (pts[:, 1:] - pts[:, :-1]) @ rot[:, 1:]  # (B, S, K, 3): the motion in the blade's frame
+        lx, ly, lz = local.unbind(-1)
+        # lead = local . normal > 0 (normal z = 0), exactly: a rounded sum is positive iff the exact one is.
+        cuts = lx * self._lead_normal[0] > ly * self._lead_normal[1]
+        # Edge first rather than face first: |lz| <= |(lx, ly)|. That norm (a slow op) is at least the larger
+        # of |lx| and |ly|, which decides most points; it is computed only if some are left.
+        lz = lz.abs()
+        edge_first = lz <= torch.maximum(lx.abs(), ly.abs())
+        undecided = cuts & ~edge_first
+        if bool(undecided.any()):
+            edge_first |= undecided & (lz <= local[..., :2].norm(dim=-1))
+        cuts &= edge_first  # where an edge leads
+        coords = grid.voxel_coords(pts[:, 1:])
+        sweep = torch.where(cuts, coords @ grid.key_weights, math.nan)  # (B, S, K) keys (unchecked) or NaN
+        # An edge point stays in a voxel for a substep or two and neighbouring points share voxels: look up one
+        # point of each run of equal keys along the sweep and along the edge (the first of a voxel's stays).
+        # Keys of points outside the box alias voxels far from any neighbour's: they are checked after this.
+        keep = cuts  # (cuts is not needed after this)
+        keep[:, 1:].logical_and_(sweep[:, 1:] != sweep[:, :-1])
+        keep[:, :, 1:].logical_and_(sweep[:, :, 1:] != sweep[:, :, :-1])
+        sel = keep.view(-1).nonzero().squeeze(1)
+        n_sel = len(sel)
+        # The blunt parts at the new pose are looked up with the sweep (the grid is static; only their removal
+        # waits for the cuts').
+        blunt = p[:, 1:] + self.samples["blunt"] @ rot[:, -1].transpose(-1, -2)  # (B, M, 3)
+        ids, run = grid.find(grid.coord_keys(torch.cat(
+            [coords.view(-1, 3).index_select(0, sel), grid.voxel_coords(blunt).view(-1, 3)])))
+        label = grid.run_label.index_select(0, run).to(torch.int64)
+        hit = ids[:n_sel] >= 0
+        bit = sel // ((s1 - 1) * k) * self._bits_per_env + ids[:n_sel]
+        self._remove(((bit << LABEL_BITS) | label[:n_sel])[hit], self.step_cut)
 
-        # Blunt contact at the new pose.
-        blunt = p1[:, None] + torch.einsum("bij,mj->bmi", rot[:, -1], self.samples["blunt"])
-        bid = self.grid.lookup(blunt)
-        benv = torch.arange(self.num_envs, device=self.device)[:, None].expand_as(bid)
-        inside = bid >= 0
-        contact = torch.zeros_like(inside)
-        contact[inside] = ~self.is_removed(benv[inside], bid[inside])
+        # Blunt contact: samples in intact tissue.
+        bid, bslot = ids[n_sel:], self._blunt_slot0 + label[n_sel:]
+        bbit = self._blunt_bit0 + bid.clamp(min=0)
+        contact = (bid >= 0) & self._masks(bbit)[2]
         if bool(contact.any()):
-            labels = torch.zeros_like(bid)
-            labels[contact] = self.grid.labels(bid[contact]).to(torch.int64)
-            vol = self.samples["blunt_volume"][None].expand_as(blunt[..., 0])
-            self.stress_m3.view(-1).scatter_add_(0, (benv * NUM_LABELS + labels)[contact], vol[contact])
-            tearing = contact & (self.stress_m3.gather(1, labels) > self.tear_threshold_m3[labels])
-            self.step_torn += self._remove(benv[tearing], bid[tearing])
+            self.stress_m3.view(-1).scatter_add_(0, bslot[contact], self._blunt_volume[contact])
+            threshold = self.tear_threshold_m3.index_select(0, label[n_sel:])
+            over = self.stress_m3.view(-1).index_select(0, bslot) > threshold
+            self._remove(((bbit << LABEL_BITS) | label[n_sel:])[contact & over], self.step_torn)
         self.cut_count += self.step_cut
         self.torn_count += self.step_torn
 
+    @single_threaded_on_cpu
     def step_removed(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(env, id) of every voxel the last step removed, cut or torn."""
         if not self._step_removed:
             empty = torch.zeros(0, dtype=torch.int64, device=self.device)
             return empty, empty
-        return torch.cat([e for e, _ in self._step_removed]), torch.cat([i for _, i in self._step_removed])
+        bit = torch.cat([b[fresh] for b, fresh in self._step_removed])
+        env = bit // self._bits_per_env
+        return env, bit - env * self._bits_per_env
 
-    def removed_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(env, id) int64 of every removed voxel of every environment, sorted by env then id."""
-        return _set_bits(self.removed)
+    @single_threaded_on_cpu
+    def removed_pairs(self, envs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(env, id) int64 of every removed voxel of every environment (or of ``envs``), sorted by env then id."""
+        if envs is None:
+            return _set_bits(self.removed)
+        envs = torch.as_tensor(envs, dtype=torch.int64, device=self.device)
+        row, ids = _set_bits(self.removed[envs])
+        return envs[row], ids
 
+    @single_threaded_on_cpu
     def removed_ids(self, env: int) -> torch.Tensor:
         """Ids of the voxels removed in one environment."""
         return _set_bits(self.removed[env : env + 1])[1]

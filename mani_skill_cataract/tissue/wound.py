@@ -23,8 +23,10 @@ environment, from the voxels removed so far (cut or torn alike):
     The same for the removed posterior-surface voxels: the internal opening into the anterior chamber.
 ``internal_perforations`` (B,) int64
     Number of separate openings of the posterior surface: connected components (8-connectivity over the grid's
-    columns, as the surface is a height field) of its removed voxels. One for a clean entry; several mean a
-    ragged internal opening. 0 until the surface is breached.
+    columns, as the surface is a height field) of its removed voxels, where openings at most
+    ``PERFORATION_GAP_VOXELS`` = 2 columns apart are one and specks under ``MIN_PERFORATION_AREA_M2`` = 0.01 mm^2
+    are none (voxels of the surface's staircase clipped beside the opening). One for a clean entry; several mean
+    a ragged internal opening. 0 until the surface is breached.
 ``tunnel_length_m`` (B,), metres
     Distance from the external opening's centre to the internal one's: the length of the tunnel through the
     stroma (about 2 mm for a good incision, under about 1.5 mm leaks). As the centres lie at the layers'
@@ -36,10 +38,11 @@ such opening yet. All outputs are float32 (perforations int64) on the model's de
 per tissue are the model's ``cut_count + torn_count``; they are not repeated here.
 
 Everything is batched torch except the connected-components step, which runs on the CPU with
-:func:`scipy.ndimage.label` over a dense box around each environment's removed posterior voxels (or, for a box
-too large to hold densely, with :func:`scipy.sparse.csgraph.connected_components` over the voxels' neighbours).
+:func:`scipy.ndimage.label` over a dense box of each environment's internal-opening columns.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import torch
@@ -47,7 +50,8 @@ import torch
 from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
 from mani_skill_cataract.tissue.model import TissueModel
 
-DENSE_BOX_LIMIT = 2**24  # voxels of the dense box for scipy.ndimage.label; larger boxes use the sparse graph
+PERFORATION_GAP_VOXELS = 2  # openings this many voxel columns apart or closer are one
+MIN_PERFORATION_AREA_M2 = (0.1e-3) ** 2  # a hole smaller than 0.1 x 0.1 mm is a voxel speck, not a perforation
 _NAN = float("nan")
 
 
@@ -71,72 +75,92 @@ def _opening(centres: torch.Tensor, env: torch.Tensor, num_envs: int, h: float):
     return mean, width
 
 
-def count_components(ijk: np.ndarray) -> int:
-    """Connected components (26-connectivity) of voxels given by their (N, 3) integer indices."""
-    if len(ijk) == 0:
+def count_openings(columns: np.ndarray, voxel_size_m: float) -> int:
+    """Separate openings among the posterior-surface columns ``columns`` (N, 2) (voxel indices i, j).
+
+    Openings at most ``PERFORATION_GAP_VOXELS`` columns apart count as one, and specks smaller than
+    ``MIN_PERFORATION_AREA_M2`` as none: at a coarse voxel size the blade's plane clips single voxels of the posterior
+    surface's staircase just beside the opening, which are not separate holes in the membrane.
+    """
+    if len(columns) == 0:
         return 0
-    lo = ijk.min(0)
-    local = ijk - lo
-    size = local.max(0) + 1
-    if int(np.prod(size)) <= DENSE_BOX_LIMIT:
-        from scipy import ndimage
+    from scipy import ndimage
 
-        box = np.zeros(tuple(int(s) for s in size), dtype=bool)
-        box[local[:, 0], local[:, 1], local[:, 2]] = True
-        return int(ndimage.label(box, structure=np.ones((3, 3, 3), dtype=bool))[1])
-    # Sparse: link each voxel to its 13 "forward" neighbours that are present, then count graph components.
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    size = size.astype(np.int64) + 2  # a margin so neighbour keys never wrap across rows
-    key = ((local[:, 0] + 1) * size[1] + (local[:, 1] + 1)) * size[2] + (local[:, 2] + 1)
-    order = np.argsort(key)
-    sorted_key = key[order]
-    offsets = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
-                        if (a, b, c) > (0, 0, 0)], dtype=np.int64)
-    rows, cols = [np.arange(len(key))], [np.arange(len(key))]
-    for a, b, c in offsets:
-        nb = key + (a * size[1] + b) * size[2] + c
-        pos = np.clip(np.searchsorted(sorted_key, nb), 0, len(key) - 1)
-        hit = sorted_key[pos] == nb
-        rows.append(np.nonzero(hit)[0])
-        cols.append(order[pos[hit]])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(len(key), len(key)))
-    return int(connected_components(graph, directed=False)[0])
+    local = columns - columns.min(0) + 1
+    box = np.zeros(tuple(int(n) for n in local.max(0) + 2), dtype=bool)
+    box[local[:, 0], local[:, 1]] = True
+    eight = np.ones((3, 3), dtype=bool)
+    labels, n = ndimage.label(ndimage.binary_dilation(box, eight, iterations=math.ceil(PERFORATION_GAP_VOXELS / 2)), structure=eight)
+    sizes = np.bincount(labels[box], minlength=n + 1)[1:]  # each opening's own columns, not the dilation's
+    min_columns = max(1, math.ceil(MIN_PERFORATION_AREA_M2 / voxel_size_m**2 - 1e-9))
+    return int((sizes >= min_columns).sum())
 
 
-def wound_geometry(model: TissueModel) -> dict[str, torch.Tensor]:
-    """The external and internal openings and the tunnel of every environment (see the module docstring)."""
-    grid = model.grid
-    B, dev, h = model.num_envs, model.device, grid.voxel_size_m
-    env, ids = model.removed_pairs()
-    labels = grid.labels(ids) if ids.numel() else torch.zeros(0, dtype=torch.uint8, device=dev)
-    out: dict[str, torch.Tensor] = {}
-    openings = {}
+def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """Of removed voxels ``(env, ids)``: the corneal ones at the external and at the internal surface.
+
+    Returns ``{"external": (env, ijk), "internal": (env, ijk)}`` (int64; ijk (N, 3) voxel indices). Whether a voxel
+    lies at a surface is fixed by the grid (no tissue stored above, or below, it), so an env can collect its
+    openings' voxels step by step from the voxels each step removes.
+    """
+    grid, dev = model.grid, model.device
+    if not ids.numel():
+        empty = (torch.zeros(0, dtype=torch.int64, device=dev), torch.zeros(0, 3, dtype=torch.int64, device=dev))
+        return {"external": empty, "internal": empty}
+    labels = grid.labels(ids)
+    ijk = grid.indices(ids)
+    centres = grid.index_centers(ijk)
+    up = torch.tensor([0.0, 0.0, grid.voxel_size_m], dtype=torch.float64, device=dev)
     # The openings are the removed corneal voxels at the top (external) and the bottom (internal) of their
     # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved.
-    ijk_all = grid.indices(ids)
-    centres_all = grid.index_centers(ijk_all)
-    up = torch.tensor([0.0, 0.0, h], dtype=torch.float64, device=dev)
     cornea = torch.isin(labels, torch.tensor([int(t) for t in CORNEA_LAYERS], dtype=torch.uint8, device=dev))
-    surface = {"external": grid.lookup(centres_all + up) < 0, "internal": grid.lookup(centres_all - up) < 0}
+    out = {}
+    for name, offset in (("external", up), ("internal", -up)):
+        sel = cornea & (grid.lookup(centres + offset) < 0)
+        out[name] = (env[sel], ijk[sel])
+    return out
+
+
+def measure_openings(grid, surface: dict[str, tuple[torch.Tensor, torch.Tensor]], num_rows: int) -> dict[str, torch.Tensor]:
+    """The wound's measures (module docstring) of ``num_rows`` environments from their surface voxels.
+
+    ``surface`` is :func:`surface_voxels`' output with ``env`` holding row indices 0..num_rows-1 (any order).
+    """
+    h = grid.voxel_size_m
+    out: dict[str, torch.Tensor] = {}
+    centres = {}
     for name in ("external", "internal"):
-        sel = cornea & surface[name]
-        centre, width = _opening(centres_all[sel], env[sel], B, h)
+        env, ijk = surface[name]
+        centre, width = _opening(grid.index_centers(ijk), env, num_rows, h)
         out[f"{name}_center_m"] = centre.to(torch.float32)
         out[f"{name}_width_m"] = width.to(torch.float32)
-        openings[name] = (centre, env[sel], ijk_all[sel])
-    _, env_i, ijk_i = openings["internal"]
-    perforations = torch.zeros(B, dtype=torch.int64)
+        centres[name] = centre
+    env_i, ijk_i = surface["internal"]
+    perforations = torch.zeros(num_rows, dtype=torch.int64)
     if env_i.numel():
-        env_np, ijk_np = env_i.cpu().numpy(), ijk_i.cpu().numpy()
-        bounds = np.searchsorted(env_np, np.arange(B + 1))  # pairs are sorted by env
+        order = torch.argsort(env_i, stable=True)
+        env_np, ijk_np = env_i[order].cpu().numpy(), ijk_i[order].cpu().numpy()
+        bounds = np.searchsorted(env_np, np.arange(num_rows + 1))
         for b in np.nonzero(np.diff(bounds))[0]:
             # The posterior surface is a height field over the columns: count components of its columns.
-            columns = ijk_np[bounds[b] : bounds[b + 1]].copy()
-            columns[:, 2] = 0
-            perforations[b] = count_components(np.unique(columns, axis=0))
-    out["internal_perforations"] = perforations.to(dev)
-    out["tunnel_length_m"] = (openings["external"][0] - openings["internal"][0]).norm(dim=-1).to(torch.float32)
+            perforations[b] = count_openings(np.unique(ijk_np[bounds[b] : bounds[b + 1], :2], axis=0), h)
+    out["internal_perforations"] = perforations.to(env_i.device)
+    out["tunnel_length_m"] = (centres["external"] - centres["internal"]).norm(dim=-1).to(torch.float32)
     return out
+
+
+def wound_geometry(model: TissueModel, envs: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """The external and internal openings and the tunnel of every environment (see the module docstring).
+
+    With ``envs`` (distinct env indices in ascending order) only those environments are measured: every output
+    then has one row per entry of ``envs``.
+    """
+    if envs is None:
+        B = model.num_envs
+        env, ids = model.removed_pairs()
+    else:
+        envs = torch.as_tensor(envs, dtype=torch.int64, device=model.device)
+        B = len(envs)
+        env, ids = model.removed_pairs(envs)
+        env = torch.searchsorted(envs, env)  # rows of the output
+    return measure_openings(model.grid, surface_voxels(model, env, ids), B)

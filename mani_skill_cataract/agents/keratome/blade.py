@@ -65,7 +65,9 @@ class BladeGeometry:
         tip_half_angle_rad: half the included angle at the tip, between the centre line and each front edge
             (28 deg; clinical keratomes have 25-30 deg). The front edge length is then
             ``width / (2 sin(half angle))`` = 1.065 x the width.
-        body_length_m: length (along x) of the parallel-sided blunt body behind the shoulders (1.5 mm).
+        body_length_m: length (along x) of the parallel-sided blunt body behind the shoulders (3.5 mm: long
+            enough that the neck stays out of a 2.5 mm tunnel while the shoulders pass into the chamber; a shorter
+            body would push the round neck into the wound and tear it).
         half_thickness_m: half the plate thickness on the centre line (0.06 mm, i.e. 0.12 mm thick).
         bevel_width_m: in-plane distance over which the double bevel rises from 0 at the outline to the full
             thickness (half the width, so the cross section is a diamond).
@@ -76,7 +78,7 @@ class BladeGeometry:
 
     width_m: float
     tip_half_angle_rad: float = math.radians(28.0)
-    body_length_m: float = 1.5e-3
+    body_length_m: float = 3.5e-3
     half_thickness_m: float = 0.06e-3
     bevel_width_m: float = float("nan")  # filled in from the width by __post_init__ when left NaN
     shaft_radius_m: float = 0.3e-3
