@@ -51,26 +51,6 @@ TARGETS = ["right_1", "left_2"]  # drawn per episode: the state must carry the d
 STEP_ONLY_INFO = ("elapsed_steps", "tissue_cut_step", "tissue_torn_step", "tissue_stress_m3")
 
 
-def _key(kwargs: dict) -> tuple:
-    return tuple(sorted((k, repr(v)) for k, v in kwargs.items()))
-
-
-@pytest.fixture(scope="module")
-def make_env():
-    """``make_env(**kwargs)``: a gym.make'd env, made once per distinct kwargs for the whole module."""
-    envs: dict[tuple, gym.Env] = {}
-
-    def get(**kwargs) -> gym.Env:
-        key = _key(kwargs)
-        if key not in envs:
-            envs[key] = gym.make(ENV_ID, **kwargs)
-        return envs[key]
-
-    yield get
-    for env in envs.values():
-        env.close()
-
-
 def _assert_same_tree(a, b, exact=True):
     if isinstance(a, dict):
         assert isinstance(b, dict) and a.keys() == b.keys()

@@ -38,26 +38,6 @@ STEP_M = 0.2e-3  # Keratome.MAX_STEP_TRANSLATION_M: a normalised action of 1
 TOOL_QPOS_ABOVE_CORNEA = (0.003, 0.0, 0.0145, 0.0, 0.4, 0.0)
 
 
-def _key(kwargs: dict) -> tuple:
-    return tuple(sorted((k, repr(v)) for k, v in kwargs.items()))
-
-
-@pytest.fixture(scope="module")
-def make_env():
-    """``make_env(**kwargs)``: a gym.make'd env, made once per distinct kwargs for the whole module."""
-    envs: dict[tuple, gym.Env] = {}
-
-    def get(**kwargs) -> gym.Env:
-        key = _key(kwargs)
-        if key not in envs:
-            envs[key] = gym.make(ENV_ID, **kwargs)
-        return envs[key]
-
-    yield get
-    for env in envs.values():
-        env.close()
-
-
 def _eye_ids(env) -> list[int]:
     return [i for name, i in env.unwrapped.segmentation_ids.items() if not name.startswith("keratome/") and name != "drape"]
 

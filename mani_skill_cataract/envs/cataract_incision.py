@@ -89,7 +89,7 @@ from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS
 from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
-from mani_skill_cataract.sectors import NO_SECTOR, SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
+from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
@@ -426,7 +426,6 @@ class CataractIncisionEnv(BaseEnv):
         Every point of the tool then lies outside the eye: the blade is pitched tip-down, so the rest of the
         tool is higher than the tip, and no part of the eye is higher than its apex.
         """
-        b = len(env_idx)
         dev = self.device
         # Drawn from ManiSkill's per-sub-scene episode RNGs, not torch's global one: those are seeded by a seeded
         # reset and carried on by the unseeded ones after it (auto-resets), so whole runs repeat from one seed.
