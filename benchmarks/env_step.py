@@ -7,9 +7,14 @@ lighting and drape (the dark field around the eye) but no eye, all with the tiss
 cameras. A second baseline, "EmptyKeratomeScene-v0", drops the drape as well, so the frames are empty apart
 from the tool; it shows what filling the frame costs a software rasteriser whatever is drawn.
 
+The complete task ("task ...": the env's defaults, tissue model at 0.05 mm, dense reward, technique rules in
+high poly) runs twice: with random actions like the scenes, and driven by the reference surgeon, whose episodes
+cut a whole incision (approach, tunnel, chamber entry, withdrawal) and start again when they end.
+
 Shared machines are noisy, so the environments are stepped in turns, round after round, and each figure is
 the median over rounds of the per-round ratio (all environments of a round ran within seconds of each other).
-Goals (issue 2): with rgb, low poly >= 0.8 and high poly >= 0.5 of the bare scene.
+Goals: issue 2, with rgb, low poly >= 0.8 and high poly >= 0.5 of the bare scene; issue 4, the complete task
+>= 0.7 of the bare scene with state obs and >= 0.8 with rgb.
 """
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ import mani_skill_cataract  # noqa: F401  (registers the task)
 from mani_skill.utils.registration import register_env
 from mani_skill_cataract.anatomy import Eye
 from mani_skill_cataract.envs.cataract_incision import CataractIncisionEnv
+from mani_skill_cataract.surgeons import ReferenceSurgeon
 
 
 @register_env("BareKeratomeScene-v0", max_episode_steps=200)
@@ -44,12 +50,28 @@ class EmptyKeratomeScene(BareKeratomeScene):
         return None
 
 
-def time_steps(env, steps: int, rng: np.random.Generator) -> float:
-    actions = rng.uniform(-1, 1, (steps,) + env.action_space.shape).astype(np.float32)
-    start = time.perf_counter()
-    for a in actions:
-        env.step(a)
-    return steps / (time.perf_counter() - start)
+class Driver:
+    """Steps an env with random actions or the reference surgeon, starting a new episode when one ends."""
+
+    def __init__(self, env, surgeon: bool, rng: np.random.Generator):
+        self.env, self.rng = env, rng
+        self.surgeon = ReferenceSurgeon(env) if surgeon else None
+        env.reset(seed=0)
+
+    def steps_per_s(self, steps: int) -> float:
+        env = self.env
+        elapsed = 0.0
+        for _ in range(steps):
+            if self.surgeon is None:
+                action = self.rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+            else:
+                action = self.surgeon.act()  # the policy's time is not the env's: it stays off the clock
+            start = time.perf_counter()
+            _, _, terminated, truncated, _ = env.step(action)
+            elapsed += time.perf_counter() - start
+            if bool(terminated.any() | truncated.any()):
+                env.reset()
+        return steps / elapsed
 
 
 def main() -> None:
@@ -64,36 +86,38 @@ def main() -> None:
     # The scenes alone have the tissue model off (benchmarks/tissue_step.py measures what it adds); the complete
     # task is the env's defaults: tissue at 0.05 mm, dense reward, technique rules (high poly).
     scene = dict(voxel_size_m=None)
+    task = dict(id="CataractIncision-v1", reward_mode="dense")
     variants = {
         "empty (tool only)": dict(id="EmptyKeratomeScene-v0", **scene),
         "bare (no eye)": dict(id="BareKeratomeScene-v0", **scene),
         "low_poly": dict(id="CataractIncision-v1", stage="low_poly", **scene),
         "high_poly": dict(id="CataractIncision-v1", stage="high_poly", **scene),
-        "task low_poly": dict(id="CataractIncision-v1", stage="low_poly", reward_mode="dense"),
-        "task high_poly": dict(id="CataractIncision-v1", stage="high_poly", reward_mode="dense"),
+        "task low_poly, random": dict(task, stage="low_poly"),
+        "task high_poly, random": dict(task, stage="high_poly"),
+        "task low_poly, surgeon": dict(task, stage="low_poly", surgeon=True),
+        "task high_poly, surgeon": dict(task, stage="high_poly", surgeon=True),
     }
     print(f"CataractIncision-v1 env.step, 1 env, CPU sim, control {args.control_mode}, {args.steps} steps x {args.rounds} rounds")
     for obs_mode in args.obs_modes:
-        envs = {}
+        drivers = {}
         for name, spec in variants.items():
             spec = dict(spec)
+            surgeon = spec.pop("surgeon", False)
             env = gym.make(spec.pop("id"), obs_mode=obs_mode, control_mode=args.control_mode, **spec)
-            env.reset(seed=0)
-            time_steps(env, 5, rng)  # warm-up: first renders compile shaders
-            envs[name] = env
-        sps = {name: [] for name in envs}
+            drivers[name] = Driver(env, surgeon, rng)
+            drivers[name].steps_per_s(5)  # warm-up: first renders compile shaders
+        sps = {name: [] for name in drivers}
         for _ in range(args.rounds):
-            for name, env in envs.items():
-                sps[name].append(time_steps(env, args.steps, rng))
-                env.reset()
+            for name, driver in drivers.items():
+                sps[name].append(driver.steps_per_s(args.steps))
         bare = np.array(sps["bare (no eye)"])
         print(f"\nobs_mode={obs_mode}")
-        print(f"  {'scene':20s} {'steps/s (median)':>17s} {'ratio to bare':>14s}")
+        print(f"  {'scene':24s} {'steps/s (median)':>17s} {'ratio to bare':>14s}")
         for name, values in sps.items():
             ratio = statistics.median((np.array(values) / bare).tolist())
-            print(f"  {name:20s} {statistics.median(values):17.1f} {ratio:14.2f}")
-        for env in envs.values():
-            env.close()
+            print(f"  {name:24s} {statistics.median(values):17.1f} {ratio:14.2f}")
+        for driver in drivers.values():
+            driver.env.close()
 
 
 if __name__ == "__main__":

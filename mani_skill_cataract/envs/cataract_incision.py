@@ -138,6 +138,7 @@ class CataractIncisionEnv(BaseEnv):
     SUPPORTED_ROBOTS = ["keratome", "keratome_2.4mm", "keratome_2.2mm"]
     SUPPORTED_REWARD_MODES = ["dense", "normalized_dense", "sparse", "none"]
     agent: Keratome
+    _edge_cache: tuple[torch.Tensor, torch.Tensor] | None = None  # see _tool_state
 
     def __init__(
         self,
@@ -276,6 +277,7 @@ class CataractIncisionEnv(BaseEnv):
         self.scene.add_directional_light([-0.5, -0.3, -0.4], [0.35, 0.35, 0.4])
 
     def _load_scene(self, options: dict):
+        self._edge_cache = None  # a new eye
         if self.randomize_anatomy:
             params = [
                 EyeParams.sample(np.random.default_rng(int(self._batched_episode_rng[i].randint(2**31))), fixed=self.eye_overrides)
@@ -473,8 +475,17 @@ class CataractIncisionEnv(BaseEnv):
 
     def edge_to_eye_distance(self) -> torch.Tensor:
         """(B,) signed distance (m) from the blade's sharp edge to the eye's outer surface."""
+        return self._tool_state()[1].min(dim=1).values
+
+    def _tool_state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The tip's raw pose (B, 7) and the signed distances (B, K) of the sharp edge's points (tip first) to the
+        eye's surface. Observation, rules and success all ask for them each step: computed once per tool pose."""
+        raw = self.agent.tcp.pose.raw_pose
+        if self._edge_cache is not None and torch.equal(self._edge_cache[0], raw):
+            return self._edge_cache
         pts = self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE)
-        return self.eye.surface_distance_m(pts).min(dim=1).values
+        self._edge_cache = (raw.clone(), self.eye.surface_distance_m(pts))
+        return self._edge_cache
 
     def evaluate(self) -> dict:
         if self.tissue is None:
@@ -585,19 +596,20 @@ class CataractIncisionEnv(BaseEnv):
 
     def _blade_angle(self) -> torch.Tensor:
         """(B,) angle (rad) between the blade's plane and the iris plane: that of its face normal to the axis."""
-        w, x, y, _ = self.agent.tcp_pose.q.unbind(-1)
+        w, x, y, _ = self._tool_state()[0][:, 3:].unbind(-1)
         normal_z = 1 - 2 * (x * x + y * y)  # z component of the tool's +z axis (the face normal) in the world
         return torch.acos(torch.clamp(normal_z.abs(), max=1.0))
 
     def _tip_in_eye(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(B,) bool: the tip is in the cornea; (B,) m: its depth below the posterior cornea (0 unless inside it)."""
-        p = self.agent.tcp_pose.p
+        raw, distance = self._tool_state()
+        p = raw[:, :3]
         r = p[:, :2].norm(dim=1)
         z = p[:, 2].to(torch.float64)
         under = r < self.eye.limbus_radius_m
         posterior = self.eye.cornea_posterior_z_m(r)
         in_cornea = under & (z <= self.eye.cornea_anterior_z_m(r)) & (z >= posterior)
-        in_chamber = under & (z < posterior) & (self.eye.surface_distance_m(p[:, None])[:, 0] < 0)
+        in_chamber = under & (z < posterior) & (distance[:, 0] < 0)  # the edge's first point is the tip
         return in_cornea, torch.where(in_chamber, posterior - z, torch.zeros_like(z)).to(torch.float32)
 
     def _update_incision(self) -> None:

@@ -1,0 +1,708 @@
+"""The scripted reference surgeon: a uniplanar clear-corneal incision through the env's public action interface.
+
+It acts only through ``env.step(action)`` in control mode ``pd_ee_delta_pose`` and reads the env's state to plan
+(the tip pose, the eye's analytic geometry, the blade's dimensions, the target sector and the technique rules), as
+ManiSkill's scripted motion-planning solutions do. One plan per episode, made at the first
+:meth:`ReferenceSurgeon.act` after a reset:
+
+- azimuth: the centre of the target sector (the env's drawn ``target_sector`` unless the params name one, in the
+  env's own :class:`~mani_skill_cataract.sectors.SectorLayout`), jittered (seeded) within the sector's middle half;
+- incision frame: the tip points radially inward at that azimuth (toward the optical axis), tilted tip-UP by
+  the blade angle from the iris plane, the blade's face otherwise level (no roll);
+- blade angle: the one whose straight path gives the requested tunnel length, found by bisection over the path's
+  crossings of the analytic anterior and posterior corneal surfaces (or given explicitly);
+- depth: the tip advances until both shoulders (the full-width cross section) are a margin past the posterior
+  corneal surface, so the internal opening is the blade's full width;
+- check: every sample of the blade, along the whole straight path, is labelled with the repo's tissue labels;
+  a path that would touch anything but cornea and aqueous, or re-enter the cornea from the chamber (a second
+  perforation), is flattened a degree at a time (not below the technique rules' smallest blade angle) until it
+  does not.
+
+The analytic tunnel length is measured between the openings' predicted centres (mean crossings across the blade's
+width); the env's voxel measurement comes out about 0.1 mm shorter, well inside the rules' 1.5-2.5 mm.
+
+Phases (per env): ``approach`` (travel to a pose ``clearance`` above the pre-entry pose while turning, always
+tip-down, to the incision azimuth: the tool's body stays above its tip, so nothing of it can touch the eye),
+``descend`` (straight down to the pre-entry pose while pitching tip-up about the horizontal axis across the
+radius: the body swings outward, over the sclera, which falls away faster than the blade), ``insert`` (touch
+down, tunnel and enter the chamber: one straight advance along the blade's axis, with no turn once in tissue:
+the slit the edges cut is one voxel thick, so turning would press the faces into intact tissue and tear it),
+``withdraw`` (back along the same line to the pre-entry pose, outside the eye) and ``hold`` (zero action). In
+the low-poly stage the env ends the episode (success) when the wound opens, during ``insert``; in the high-poly
+stage when the blade is back out of the eye, during ``withdraw``.
+
+Defects, for tests and for demonstrations of bad technique, are parameters of the same surgeon (see
+:data:`BAD_INCISIONS`).
+
+Success rate: ``python -m mani_skill_cataract.surgeons.reference --episodes-per-sector 20 --stages low_poly
+high_poly [--randomize-anatomy] [--blade-width-mm 2.75]`` prints a sector x stage table.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle, quaternion_to_matrix
+
+from mani_skill_cataract.agents.keratome.blade import BladeGeometry
+from mani_skill_cataract.agents.keratome.controllers import euler_zyx_to_matrix
+from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
+from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS, Tissue, tissue_at
+from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, check_sector
+from mani_skill_cataract.technique import TECHNIQUE_FLAGS, WIDTH_ALLOWANCE_VOXELS, TechniqueRules
+
+CONTROL_MODE = "pd_ee_delta_pose"
+ENV_ID = "CataractIncision-v1"
+
+APPROACH, DESCEND, INSERT, WITHDRAW, HOLD, PRESS, RELEASE = range(7)
+PHASE_NAMES = ("approach", "descend", "insert", "withdraw", "hold", "press", "release")
+
+# Planner resolution: path samples along the blade axis and across the blade, and the angle bracket searched.
+_S_STEP_M = 0.02e-3
+_LATERAL_LINES = 15
+_ANGLE_BRACKET_RAD = (math.radians(5.0), math.radians(40.0))
+_ANGLE_BISECTIONS = 20
+_CHECK_STEP_M = 0.05e-3
+_CHECK_SPACING_M = 0.1e-3
+# What the blade may touch: cutting the limbus raises entry_too_posterior (high poly) or fails (low poly).
+_ALLOWED = (int(Tissue.AIR), int(Tissue.AQUEOUS), *(int(t) for t in CORNEA_LAYERS))
+_CORNEA = tuple(int(t) for t in CORNEA_LAYERS)
+
+
+@dataclass(frozen=True)
+class SurgeonParams:
+    """What the reference surgeon does (SI units).
+
+    Attributes:
+        sector: the sector to cut in (index 0-5 or name, see :mod:`mani_skill_cataract.sectors`); None: the env's
+            drawn target sector (``info["target_sector"]``), per env.
+        layout: the sector layout ``sector`` refers to; None: the env's own ``sector_layout``.
+        target_phi_rad: an explicit azimuth (rad, 0 = temporal, +x) instead of a sector's centre; no jitter.
+        jitter_fraction: the entry azimuth is drawn uniformly within this fraction of the sector's half-width
+            about its centre (seeded), so the wound stays well inside the sector.
+        seed: seed of that jitter (:meth:`ReferenceSurgeon.reset` mixes in the reset seed).
+        tunnel_length_m: stromal tunnel between the openings' centres that the blade angle is chosen for.
+        blade_angle_rad: tip-up angle of the blade from the iris plane; None: chosen for ``tunnel_length_m``.
+            Negative values point the tip down (a defect).
+        entry_offset_m: how far inside the limbus's front edge (``r_l``) the tip meets the corneal surface;
+            negative enters on the limbus (a defect).
+        speed: fraction of the per-step limits (0.2 mm per axis, 2 deg) used.
+        chamber_margin_m: how far (vertically) every point of the sharp edges, the shoulders last, goes below
+            the posterior corneal surface before the blade is withdrawn.
+        overshoot_m: extra advance along the axis past that (a defect when large: too deep).
+        standoff_m: distance along the axis from the pre-entry pose to the entry point.
+        clearance_m: the approach travels this far above the corneal apex (or the pre-entry pose, if higher).
+        withdraw_yaw_rad: turn of the blade in its own plane spread over the withdrawal (a defect: widens the
+            wound).
+        blunt_push_m: if > 0, instead of incising, press the blade's flat face this far into the cornea at the
+            entry point and lift it off again (a defect: tears, cuts nothing).
+    """
+
+    sector: int | str | None = None
+    layout: SectorLayout | None = None
+    target_phi_rad: float | None = None
+    jitter_fraction: float = 0.5
+    seed: int = 0
+    tunnel_length_m: float = 1.7e-3
+    blade_angle_rad: float | None = None
+    entry_offset_m: float = 0.15e-3
+    speed: float = 1.0
+    chamber_margin_m: float = 0.1e-3
+    overshoot_m: float = 0.0
+    standoff_m: float = 0.8e-3
+    clearance_m: float = 1.0e-3
+    withdraw_yaw_rad: float = 0.0
+    blunt_push_m: float = 0.0
+
+    def __post_init__(self):
+        if self.sector is not None:
+            object.__setattr__(self, "sector", check_sector(self.sector))
+
+    @classmethod
+    def for_sector(cls, sector: int | str, layout: SectorLayout | None = None, **kwargs) -> "SurgeonParams":
+        """Params aiming at ``sector`` (index or name) of ``layout`` (None: the env's own layout)."""
+        return cls(sector=check_sector(sector), layout=layout, **kwargs)
+
+
+# Bad technique, each a change of the reference parameters, with the defect it produces (tests check each).
+BAD_INCISIONS: dict[str, dict] = {
+    # Entry 0.6 mm outside r_l: the edges cut limbus (and sclera/vessels): entry_too_posterior, or a failure
+    # where wrong tissue is cut (the limbus itself in the low-poly stage).
+    "too_posterior": dict(entry_offset_m=-0.6e-3),
+    # Entry 2.2 mm inside r_l: encroaches on the optical zone (external centre more than 1.5 mm inside r_l).
+    # Tip-down 15 deg: from there no tip-up path reaches the chamber (the posterior cornea is flatter than it).
+    "too_central": dict(entry_offset_m=2.2e-3, blade_angle_rad=-math.radians(15.0)),
+    # Blade held flat to the iris plane: a short tunnel (< 1.5 mm) and a plane angle under 10 deg.
+    "too_flat": dict(blade_angle_rad=0.0),
+    # Tip-down entry pushed 2.5 mm on: the tip dives more than 1.5 mm into the chamber, toward the iris.
+    "too_deep": dict(blade_angle_rad=-math.radians(20.0), overshoot_m=2.5e-3),
+    # A 20 deg turn in the blade's plane on the way out: the edges widen the external opening by ~0.7 mm, past
+    # the rules' 0.3 mm plus the voxel allowance (12 deg widens it by ~0.4 mm: within the allowance).
+    "tilted_withdrawal": dict(withdraw_yaw_rad=math.radians(20.0)),
+    # The flat face, laid parallel to the cornea 2.8 mm inside r_l, pressed 0.2 mm into it along its normal:
+    # tissue torn, nothing cut.
+    "blunt_push": dict(blunt_push_m=0.2e-3, entry_offset_m=2.8e-3),
+}
+
+
+# ----------------------------------------------------------------------------------------------------------- #
+# Planning (batched torch, float64, CPU)
+# ----------------------------------------------------------------------------------------------------------- #
+@dataclass
+class IncisionPlan:
+    """Per-env plan (tensors with a leading env dimension; metres, radians, world frame)."""
+
+    phi: torch.Tensor  # (B,) azimuth of the entry
+    blade_angle: torch.Tensor  # (B,) tip-up angle from the iris plane
+    entry: torch.Tensor  # (B, 3) where the tip meets the outer surface
+    rot: torch.Tensor  # (B, 3, 3) tool rotation during the incision
+    axis: torch.Tensor  # (B, 3) the blade's +x: the path's direction
+    pre_entry: torch.Tensor  # (B, 3) tip at the start of the straight path (outside the eye)
+    high: torch.Tensor  # (B, 3) tip at the end of the approach, above the pre-entry pose
+    rot_high: torch.Tensor  # (B, 3, 3) tool rotation at the end of the approach (tip-down, incision azimuth)
+    s_goal: torch.Tensor  # (B,) deepest tip advance along the axis, from the entry point
+    predicted_tunnel: torch.Tensor  # (B,) tunnel between the predicted openings' centres
+    predicted_external: torch.Tensor  # (B, 3) predicted external opening centre
+    max_tip_depth: torch.Tensor  # (B,) deepest the tip goes below the posterior cornea (or the inner wall)
+    path_clear: torch.Tensor  # (B,) bool: the blade touches only cornea and aqueous, and perforates once
+    flattened_deg: torch.Tensor  # (B,) how far the angle was flattened to keep the path clear
+
+
+def incision_frame(phi: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 3) tool rotation: tip toward the axis at azimuth phi, tilted tip-up by ``angle``, no roll."""
+    return euler_zyx_to_matrix(phi + math.pi, -angle, torch.zeros_like(phi))
+
+
+def surface_height(geo: EyeGeometry, r: torch.Tensor) -> torch.Tensor:
+    """(B, N) z of the eye's outer surface at cylindrical radius r (B, N), by bisection on its signed distance."""
+    lo = torch.zeros_like(r)
+    hi = (geo.apex_z[:, None] + 1e-3).expand_as(r).clone()
+    zero = torch.zeros_like(r)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        outside = geo.surface_distance(torch.stack([r, zero, mid], -1)) > 0
+        hi = torch.where(outside, mid, hi)
+        lo = torch.where(outside, lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def _first_crossing(f: torch.Tensor, s: torch.Tensor, after: torch.Tensor | None = None) -> torch.Tensor:
+    """s (B, K) where f (B, K, S) first goes from >= 0 to < 0 (after s = ``after``), linearly interpolated; NaN if never."""
+    a, b = f[..., :-1], f[..., 1:]
+    down = (a >= 0) & (b < 0)
+    if after is not None:
+        down &= s[:-1] >= after[..., None]
+    idx = torch.argmax(down.to(torch.int8), dim=-1)
+    found = down.gather(-1, idx[..., None])[..., 0]
+    fa, fb = a.gather(-1, idx[..., None])[..., 0], b.gather(-1, idx[..., None])[..., 0]
+    s0 = s[idx]
+    out = s0 + (s[1] - s[0]) * fa / (fa - fb)
+    return torch.where(found, out, torch.full_like(out, math.nan))
+
+
+def _line_crossings(geo, entry, rot, lateral, s, margin=0.0):
+    """Crossings, along lines parallel to the blade axis through ``entry + y * tool_y``, of the outer surface
+    (anterior cornea) and then of the posterior corneal surface lowered by ``margin``.
+
+    lateral (K,) offsets y (m); s (S,) advances along the axis. Returns s_anterior, s_posterior (B, K).
+    """
+    d, yt = rot[:, :, 0], rot[:, :, 1]
+    pts = entry[:, None, None] + lateral[None, :, None, None] * yt[:, None, None] + s[None, None, :, None] * d[:, None, None]
+    B, K, S = pts.shape[:3]
+    flat = pts.reshape(B, K * S, 3)
+    f_out = geo.surface_distance(flat).reshape(B, K, S)
+    r = torch.linalg.norm(flat[..., :2], dim=-1)
+    f_post = (flat[..., 2] - geo.inner_wall_z(r) + margin).reshape(B, K, S)
+    s_a = _first_crossing(f_out, s)
+    s_p = _first_crossing(f_post, s, after=torch.nan_to_num(s_a, nan=float(s[0])))
+    return s_a, s_p
+
+
+def _predicted_openings(geo, entry, rot, half_width):
+    """Predicted centres of the external and internal openings: the mean crossing over the blade's width."""
+    lateral = torch.linspace(-half_width, half_width, _LATERAL_LINES, dtype=entry.dtype)
+    s = torch.arange(-1.5e-3, 5e-3, _S_STEP_M, dtype=entry.dtype)
+    s_a, s_p = _line_crossings(geo, entry, rot, lateral, s)
+    d, yt = rot[:, :, 0], rot[:, :, 1]
+    on = lambda sk: entry[:, None] + lateral[None, :, None] * yt[:, None] + sk[..., None] * d[:, None]  # noqa: E731
+    return on(s_a).mean(1), on(s_p).mean(1)
+
+
+def _tunnel(geo, phi, angle, entry, half_width):
+    ext, internal = _predicted_openings(geo, entry, incision_frame(phi, angle), half_width)
+    return torch.linalg.norm(ext - internal, dim=-1), ext
+
+
+def _chamber_depth_s(geo, entry, rot, blade: BladeGeometry, margin):
+    """Tip advance at which every sharp-edge point is ``margin`` below the posterior corneal surface."""
+    edge = torch.as_tensor(blade.sharp_edge_points(9), dtype=entry.dtype)  # tool frame, tip first
+    s = torch.arange(-1.5e-3, 8e-3, _S_STEP_M, dtype=entry.dtype)
+    _, s_p = _line_crossings(geo, entry, rot, edge[:, 1], s, margin=margin)
+    # A point at tool-frame x crosses when the tip is -x further along; a NaN (never crosses) stays NaN.
+    return (s_p - edge[None, :, 0]).amax(dim=1)
+
+
+def _blade_samples(blade: BladeGeometry) -> torch.Tensor:
+    """Tool-frame points covering the plate (edges included) for the path check."""
+    h = _CHECK_SPACING_M
+    xs = np.arange(blade.rear_x_m, 1e-12, h)
+    ys = np.arange(-blade.half_width_m, blade.half_width_m + 1e-12, h)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    inside = -gx * math.tan(blade.tip_half_angle_rad) >= np.abs(gy) - 1e-12
+    plate = np.stack([gx[inside], gy[inside], np.zeros(int(inside.sum()))], 1)
+    return torch.as_tensor(np.concatenate([plate, blade.sharp_edge_points(25)]), dtype=torch.float64)
+
+
+def check_path(geo, entry, rot, s_from, s_to, blade: BladeGeometry):
+    """Label the blade's samples along the straight path from tip advance s_from to s_to (per env).
+
+    Returns (clear (B,) bool, max tip depth below the inner wall (B,) m): clear means only air, cornea and aqueous
+    are touched and no sample goes back into the cornea once it has reached the chamber (one perforation).
+    """
+    pts_local = _blade_samples(blade)
+    n = int(math.ceil(float((s_to - s_from).max()) / _CHECK_STEP_M)) + 1
+    t = torch.linspace(0.0, 1.0, n, dtype=entry.dtype)
+    s = s_from[:, None] + t[None] * (s_to - s_from)[:, None]  # (B, S)
+    d = rot[:, :, 0]
+    tips = entry[:, None] + s[..., None] * d[:, None]  # (B, S, 3)
+    pts = tips[:, :, None] + torch.einsum("bij,kj->bki", rot, pts_local)[:, None]  # (B, S, K, 3)
+    B, S, K = pts.shape[:3]
+    labels = tissue_at(geo, pts.reshape(B, S * K, 3)).reshape(B, S, K).to(torch.int64)
+    allowed = torch.isin(labels, torch.tensor(_ALLOWED)).all(dim=(1, 2))
+    in_cornea = torch.isin(labels, torch.tensor(_CORNEA))
+    reached = torch.cummax((labels == int(Tissue.AQUEOUS)).to(torch.int8), dim=1).values.bool()
+    reentry = (in_cornea & reached).any(dim=(1, 2))
+    r_tip = torch.linalg.norm(tips[..., :2], dim=-1)
+    depth = (geo.inner_wall_z(r_tip) - tips[..., 2]).amax(dim=1)
+    return allowed & ~reentry, depth
+
+
+def plan_incision(
+    geo: EyeGeometry, blade: BladeGeometry, phi: torch.Tensor, params: SurgeonParams, rules: TechniqueRules | None = None
+) -> IncisionPlan:
+    """The incision of every env (see the module docstring); ``geo`` float64 on the CPU, ``phi`` (B,), ``rules``
+    the env's technique rules (their smallest blade angle bounds the flattening; default: the default rules)."""
+    # Small tensors: torch's thread pool only adds latency here (15x on 2 cores, measured).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _plan(geo, blade, phi, params, rules or TechniqueRules())
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _plan(geo: EyeGeometry, blade: BladeGeometry, phi: torch.Tensor, params: SurgeonParams, rules: TechniqueRules) -> IncisionPlan:
+    B = phi.shape[0]
+    min_angle = math.radians(rules.blade_angle_deg[0])  # flattening stops where the blade_angle flag would rise
+    r_e = (geo.r_l - params.entry_offset_m)[:, None]
+    z_e = surface_height(geo, r_e)[:, 0]
+    r_e = r_e[:, 0]
+    entry = torch.stack([r_e * torch.cos(phi), r_e * torch.sin(phi), z_e], -1)
+    hw = blade.half_width_m
+    target = params.tunnel_length_m
+    if params.blade_angle_rad is None and params.blunt_push_m <= 0:
+        # The tunnel grows with the tip-up angle (the blade meets the steep peripheral cornea more obliquely).
+        lo = torch.full((B,), _ANGLE_BRACKET_RAD[0], dtype=torch.float64)
+        hi = torch.full((B,), _ANGLE_BRACKET_RAD[1], dtype=torch.float64)
+        for _ in range(_ANGLE_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            # NaN: the path never reaches the chamber (too steep), i.e. an endless tunnel.
+            short = torch.nan_to_num(_tunnel(geo, phi, mid, entry, hw)[0], nan=math.inf) < target
+            lo = torch.where(short, mid, lo)
+            hi = torch.where(short, hi, mid)
+        angle = 0.5 * (lo + hi)
+    elif params.blade_angle_rad is None:  # blunt push: the face parallel to the corneal surface at the entry
+        angle = torch.atan(r_e / torch.sqrt(geo.R_a**2 - r_e**2))
+    else:
+        angle = torch.full((B,), float(params.blade_angle_rad), dtype=torch.float64)
+    angle0 = angle.clone()
+    while True:
+        rot = incision_frame(phi, angle)
+        s_goal = torch.nan_to_num(_chamber_depth_s(geo, entry, rot, blade, params.chamber_margin_m), nan=0.0)
+        s_goal = s_goal + params.overshoot_m
+        if params.blunt_push_m > 0:
+            s_goal = torch.zeros_like(s_goal)  # the tip on the surface: the face is pressed from there
+        clear, depth = check_path(geo, entry, rot, torch.full_like(s_goal, -params.standoff_m), s_goal, blade)
+        fix = ~clear & (angle > min_angle + 1e-9)
+        if params.blade_angle_rad is not None or params.blunt_push_m > 0 or not bool(fix.any()):
+            break
+        # A steep blade, past the internal opening, rises toward the flattening posterior cornea: flatten it.
+        angle = torch.where(fix, torch.clamp(angle - math.radians(1.0), min=min_angle), angle)
+    tunnel, ext = _tunnel(geo, phi, angle, entry, hw)
+    d = rot[:, :, 0]
+    pre = entry - params.standoff_m * d
+    if params.blunt_push_m > 0:
+        pre = entry + params.standoff_m * rot[:, :, 2]  # above the surface along the face normal
+    high = pre.clone()
+    high[:, 2] = torch.maximum(pre[:, 2], geo.apex_z + params.clearance_m)
+    # Tip-down 10 deg at the incision azimuth: the tool's body is above its tip during the whole approach.
+    rot_high = euler_zyx_to_matrix(phi + math.pi, torch.full_like(phi, math.radians(10.0)), torch.zeros_like(phi))
+    return IncisionPlan(
+        phi=phi, blade_angle=angle, entry=entry, rot=rot, axis=d, pre_entry=pre, high=high, rot_high=rot_high,
+        s_goal=s_goal, predicted_tunnel=tunnel, predicted_external=ext, max_tip_depth=depth, path_clear=clear,
+        flattened_deg=torch.rad2deg(angle0 - angle),
+    )
+
+
+def _rot_z(angle: torch.Tensor) -> torch.Tensor:
+    c, s = torch.cos(angle), torch.sin(angle)
+    z, o = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], -2)
+
+
+def incision_azimuth(params: SurgeonParams, layout: SectorLayout, target: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """(B,) entry azimuth (rad): the sector's centre (params' sector, else each env's ``target``) plus jitter."""
+    B = target.shape[0]
+    if params.target_phi_rad is not None:
+        return torch.full((B,), float(params.target_phi_rad), dtype=torch.float64)
+    sectors = [params.sector] * B if params.sector is not None else [int(s) for s in target.tolist()]
+    centre = torch.tensor([layout.sector_center_rad(s) for s in sectors], dtype=torch.float64)
+    bounds = torch.tensor([layout.sector_bounds_rad(s) for s in sectors], dtype=torch.float64)
+    half = (bounds[:, 1] - bounds[:, 0]) / 2
+    jitter = torch.as_tensor(rng.uniform(-1.0, 1.0, B), dtype=torch.float64) * params.jitter_fraction * half
+    return centre + jitter
+
+
+# ----------------------------------------------------------------------------------------------------------- #
+# The policy
+# ----------------------------------------------------------------------------------------------------------- #
+class ReferenceSurgeon:
+    """Scripted clear-corneal incision for ``CataractIncision-v1`` (any num_envs, eye, blade, stage).
+
+    Use: ``surgeon = ReferenceSurgeon(env, params)``; after each ``env.reset`` call :meth:`reset` (or let the first
+    :meth:`act` after a reset plan), then ``env.step(surgeon.act())`` until the episode ends.
+    """
+
+    def __init__(self, env, params: SurgeonParams | None = None):
+        self.env = env
+        u = env.unwrapped
+        mode = getattr(u, "control_mode", None)
+        if mode != CONTROL_MODE:
+            raise ValueError(
+                f"ReferenceSurgeon needs control_mode={CONTROL_MODE!r}; this env uses control_mode={mode!r} "
+                f"(low_poly defaults to 'pd_ee_delta_pos': pass control_mode={CONTROL_MODE!r} to gym.make)"
+            )
+        self.params = params or SurgeonParams()
+        self.blade: BladeGeometry = u.agent.blade
+        self.max_step_m = float(u.agent.MAX_STEP_TRANSLATION_M)
+        self.max_turn_rad = float(u.agent.MAX_STEP_ROTATION_RAD)
+        self.plan: IncisionPlan | None = None
+        self.phase: torch.Tensor | None = None
+        self._fresh = False
+
+    @property
+    def num_envs(self) -> int:
+        return self.env.unwrapped.num_envs
+
+    def reset(self, seed: int | None = None, info: dict | None = None) -> IncisionPlan:
+        """Plan this episode's incision from the env's current eye, aiming at the params' sector or else the env's
+        drawn target (from the reset ``info`` if given, else the env's ``evaluate()``); ``seed`` varies the jitter.
+        """
+        u = self.env.unwrapped
+        p = self.params
+        target = (info if info is not None else u.evaluate())["target_sector"].cpu()
+        layout = p.layout if p.layout is not None else u.sector_layout
+        rng = np.random.default_rng([p.seed, 0 if seed is None else int(seed)])
+        phi = incision_azimuth(p, layout, target, rng)
+        geo = build_geometry(u.eye.params, dtype=torch.float64)  # float64 on the CPU: the planner's precision
+        self.plan = plan_incision(geo, self.blade, phi, p, u.technique_rules)
+        self.phase = torch.full((self.num_envs,), APPROACH, dtype=torch.int64)
+        self._fresh = True
+        return self.plan
+
+    @property
+    def done(self) -> torch.Tensor:
+        """(B,) bool: the incision is over and the blade held still outside the eye."""
+        return self.phase == HOLD if self.phase is not None else torch.zeros(self.num_envs, dtype=torch.bool)
+
+    def phase_names(self) -> list[str]:
+        return [PHASE_NAMES[int(i)] for i in self.phase]
+
+    def act(self) -> torch.Tensor:
+        """(num_envs, 6) normalised ``pd_ee_delta_pose`` action for the current state."""
+        # A new episode (the env is at step 0 and this plan was made earlier): plan again.
+        if self.plan is None or (int(self.env.unwrapped.elapsed_steps.max()) == 0 and not self._fresh):
+            self.reset()
+        self._fresh = False
+        u = self.env.unwrapped
+        pose = u.agent.tcp_pose
+        p = pose.p.detach().to("cpu", torch.float64)
+        rot = quaternion_to_matrix(pose.q.detach().to("cpu", torch.float64))
+        plan, prm = self.plan, self.params
+        s_cur = ((p - plan.entry) * plan.axis).sum(-1)
+
+        def rot_err(target):
+            return torch.linalg.norm(matrix_to_axis_angle(target @ rot.transpose(1, 2)), dim=-1)
+
+        # Phase transitions, in order, so one call can pass several when their goals are already met.
+        ph = self.phase
+        arrived_high = (torch.linalg.norm(p - plan.high, dim=-1) < 2e-6) & (rot_err(plan.rot_high) < math.radians(0.1))
+        ph = torch.where((ph == APPROACH) & arrived_high, DESCEND, ph)
+        # On the line and turned before touching down: once in tissue the blade must not turn (see above).
+        arrived_pre = (torch.linalg.norm(p - plan.pre_entry, dim=-1) < 1e-6) & (rot_err(plan.rot) < 1e-4)
+        ph = torch.where((ph == DESCEND) & arrived_pre, INSERT, ph)
+        deepest = s_cur >= plan.s_goal - 1e-6
+        pressing = prm.blunt_push_m > 0
+        ph = torch.where((ph == INSERT) & deepest, PRESS if pressing else WITHDRAW, ph)
+        press_point = plan.entry + plan.s_goal[:, None] * plan.axis - prm.blunt_push_m * plan.rot[:, :, 2]
+        ph = torch.where((ph == PRESS) & (torch.linalg.norm(p - press_point, dim=-1) < 1e-6), RELEASE, ph)
+        ph = torch.where((ph == RELEASE) & (torch.linalg.norm(p - plan.pre_entry, dim=-1) < 1e-6), HOLD, ph)
+        out = s_cur <= -prm.standoff_m + 1e-6
+        ph = torch.where((ph == WITHDRAW) & out, HOLD, ph)
+        self.phase = ph
+
+        step_along = self.max_step_m * prm.speed / plan.axis.abs().amax(-1)  # per-axis limit, along the axis
+        target_p = p.clone()
+        target_r = rot.clone()
+        sel = ph == APPROACH
+        target_p[sel], target_r[sel] = plan.high[sel], plan.rot_high[sel]
+        sel = ph == DESCEND
+        target_p[sel], target_r[sel] = plan.pre_entry[sel], plan.rot[sel]
+        # Straight-line phases: the next point on the incision line (correcting any drift off it).
+        s_in = torch.minimum(s_cur + step_along, plan.s_goal)
+        s_back = torch.clamp(s_cur - step_along, min=-prm.standoff_m)
+        sel = ph == INSERT
+        target_p[sel] = (plan.entry + s_in[:, None] * plan.axis)[sel]
+        target_r[sel] = plan.rot[sel]
+        sel = ph == WITHDRAW
+        target_r[sel] = self._withdraw_rotation(s_cur)[sel]
+        if prm.withdraw_yaw_rad != 0.0:
+            # Back out slowly while turning, so the turn, not the withdrawal, leads the edge (it then cuts).
+            turning = rot_err(target_r) > math.radians(0.1)
+            s_back = torch.where(turning, torch.maximum(s_cur - 0.02e-3, s_back), s_back)
+        target_p[sel] = (plan.entry + s_back[:, None] * plan.axis)[sel]
+        sel = ph == PRESS
+        target_p[sel], target_r[sel] = press_point[sel], plan.rot[sel]
+        sel = ph == RELEASE  # lift the face off along its normal, back to where the press started
+        target_p[sel], target_r[sel] = plan.pre_entry[sel], plan.rot[sel]
+
+        # Translation: uniform scaling keeps the direction (per-axis clipping would bend the path).
+        a_t = (target_p - p) / self.max_step_m
+        peak = a_t.abs().amax(-1, keepdim=True)
+        a_t = a_t * torch.clamp(prm.speed / torch.clamp(peak, min=1e-12), max=1.0)
+        a_r = matrix_to_axis_angle(target_r @ rot.transpose(1, 2)) / self.max_turn_rad
+        norm = torch.linalg.norm(a_r, dim=-1, keepdim=True)
+        a_r = a_r * torch.clamp(prm.speed / torch.clamp(norm, min=1e-12), max=1.0)
+        action = torch.cat([a_t, a_r], -1)
+        action[ph == HOLD] = 0.0
+        return action.to(device=u.device, dtype=torch.float32)
+
+    def _withdraw_rotation(self, s_cur: torch.Tensor) -> torch.Tensor:
+        """The incision rotation; for the tilted-withdrawal defect, turned in the blade's plane (about its face
+        normal, through the tip) once the sharp edges are back at the external opening: only there does the
+        turn sweep an edge sideways through intact tissue (deeper, the edges are in the chamber)."""
+        plan, prm = self.plan, self.params
+        if prm.withdraw_yaw_rad == 0.0:
+            return plan.rot
+        turned = s_cur <= self.blade.front_length_m + 0.2e-3
+        angle = torch.where(turned, torch.full_like(s_cur, prm.withdraw_yaw_rad), torch.zeros_like(s_cur))
+        return plan.rot @ _rot_z(angle)
+
+
+# ----------------------------------------------------------------------------------------------------------- #
+# Episodes and the incision's checks
+# ----------------------------------------------------------------------------------------------------------- #
+DEFAULT_MAX_STEPS = 200  # CataractIncision-v1's registered max_episode_steps
+
+
+def _select_rows(info: dict, rows: torch.Tensor, into: dict) -> dict:
+    """``into`` with the rows ``rows`` (B,) bool of every batched tensor of ``info`` replaced by ``info``'s."""
+    out = dict(into)
+    for k, v in info.items():
+        if torch.is_tensor(v) and v.dim() >= 1 and v.shape[0] == rows.shape[0] and torch.is_tensor(into.get(k)):
+            out[k] = torch.where(rows.reshape(-1, *[1] * (v.dim() - 1)).to(v.device), v, into[k].to(v.device))
+        elif k not in into:
+            out[k] = v
+    return out
+
+
+def run_episode(env, seed: int | None = None, params: SurgeonParams | None = None, max_steps: int | None = None) -> dict:
+    """Reset ``env`` with ``seed`` and run the reference surgeon until every env's episode ends.
+
+    An env's episode ends at ``terminated | truncated`` (standard RL semantics; the low-poly stage terminates when
+    the wound opens, the high-poly one when the blade is back out of an opened wound, either on failure); its
+    ``info`` is kept from that step and it gets zero actions while the others finish. An episode the env would
+    only truncate (a defect raised a non-terminal technique flag, so success is out of reach) is cut short
+    once the surgeon holds still outside the eye: nothing changes after that.
+
+    Returns ``info`` (each env's at the end of its episode), ``terminated``, ``truncated`` and ``steps`` (per env:
+    steps of its episode), ``surgeon_done`` (it reached ``hold``), ``plan``, ``surgeon`` and ``max_steps``.
+    """
+    _, info = env.reset(seed=seed)
+    u = env.unwrapped
+    surgeon = ReferenceSurgeon(env, params)
+    surgeon.reset(seed, info)
+    B = u.num_envs
+    spec_limit = getattr(env.spec, "max_episode_steps", None) or getattr(u.spec, "max_episode_steps", None)
+    limit = max_steps if max_steps is not None else (spec_limit or DEFAULT_MAX_STEPS)
+    ended = torch.zeros(B, dtype=torch.bool)
+    term_all = torch.zeros(B, dtype=torch.bool)
+    trunc_all = torch.zeros(B, dtype=torch.bool)
+    steps = torch.zeros(B, dtype=torch.int64)
+    final = info
+    for t in range(limit):
+        action = surgeon.act()
+        if bool((ended | surgeon.done).all()):
+            break
+        action[ended.to(action.device)] = 0.0
+        _, _, terminated, truncated, info = env.step(action)
+        term = torch.as_tensor(terminated).reshape(-1).expand(B).cpu()
+        trunc = torch.as_tensor(truncated).reshape(-1).expand(B).cpu()
+        now = (term | trunc) & ~ended
+        live = ~ended
+        final = _select_rows(info, live, final)  # ended envs keep the info of their last step
+        term_all |= term & live
+        trunc_all |= trunc & live
+        steps += live.to(torch.int64)
+        ended |= now
+        if bool(ended.all()):
+            break
+    return dict(
+        info=final, terminated=term_all, truncated=trunc_all, steps=steps, surgeon_done=surgeon.done.clone(),
+        plan=surgeon.plan, surgeon=surgeon, max_steps=limit,
+    )
+
+
+def _wound_rules(env, info: dict) -> torch.Tensor:
+    """(B,) bool: the wound's measures meet the env's technique rules (entry band, tunnel, widths). The high-poly
+    stage flags these itself; the low-poly stage (lenient) does not, so for it they are checked here."""
+    u = env.unwrapped
+    r = u.technique_rules
+    inside, tunnel = info["entry_inside_limbus_mm"].cpu(), info["tunnel_length_mm"].cpu()
+    widths = torch.stack([info["external_width_mm"], info["internal_width_mm"]], -1).cpu()
+    max_width = u.agent.blade.width_mm + r.max_wound_excess_mm + WIDTH_ALLOWANCE_VOXELS * u.tissue.grid.voxel_size_m * 1e3
+    return (
+        (inside >= r.entry_band_mm[0]) & (inside <= r.entry_band_mm[1])
+        & (tunnel >= r.tunnel_length_mm[0]) & (tunnel <= r.tunnel_length_mm[1])
+        & (widths <= max_width).all(-1)  # NaN (no opening) fails every comparison
+    )
+
+
+def incision_checks(env, result: dict) -> dict[str, torch.Tensor]:
+    """The criteria of a good incision, per env (bool (B,)), from :func:`run_episode`'s result.
+
+    ``success`` (the env's: opened, no wrong tissue, and in high poly withdrawn with no technique flag) and
+    ``in_target_sector``; in the low-poly stage also ``wound_within_rules`` (see :func:`_wound_rules`).
+    """
+    info = result["info"]
+    checks = dict(success=info["success"].cpu(), in_target_sector=info["in_target_sector"].cpu())
+    if env.unwrapped.stage == "low_poly":
+        checks["wound_within_rules"] = _wound_rules(env, info)
+    return checks
+
+
+def failure_reasons(env, result: dict) -> dict[str, torch.Tensor]:
+    """Per env (bool (B,)): why an episode fell short: ``fail`` (wrong tissue or a terminal flag), each technique
+    flag raised, ``not_opened``, ``not_in_target``, ``wound_outside_rules`` (low poly), ``not_ended``."""
+    info = result["info"]
+    out = dict(fail=info["fail"].cpu())
+    for f in TECHNIQUE_FLAGS:
+        out[f] = info[f"technique_{f}"].cpu()
+    out["not_opened"] = ~info["incision_opened"].cpu()
+    out["not_in_target"] = ~info["in_target_sector"].cpu()
+    if env.unwrapped.stage == "low_poly":
+        out["wound_outside_rules"] = ~_wound_rules(env, info)
+    out["not_ended"] = ~result["terminated"]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------- #
+# Success rate (CLI)
+# ----------------------------------------------------------------------------------------------------------- #
+@dataclass
+class Args:
+    episodes_per_sector: int = 20
+    """episodes (reset seeds seed, seed + 1, ...) per sector and stage"""
+    stages: list[Literal["low_poly", "high_poly"]] = field(default_factory=lambda: ["low_poly", "high_poly"])
+    sectors: list[str] = field(default_factory=lambda: list(SECTOR_NAMES))
+    """sectors (names or indices) to aim at; each gets its own env with target_sector set"""
+    seed: int = 0
+    """first reset seed"""
+    randomize_anatomy: bool = False
+    """a new random eye every episode (each builds its meshes and voxel grid: slow)"""
+    blade_width_mm: float = 2.75
+    sector_layout: Literal["symmetric", "paper"] = "symmetric"
+    bad: str | None = None
+    """run a BAD_INCISIONS variant instead of the reference"""
+
+
+def measure(args: Args) -> dict:
+    """Per (stage, sector): episode counts of success, in-target and every failure reason."""
+    import gymnasium as gym
+
+    import mani_skill_cataract  # noqa: F401  (registers the env)
+
+    params = dict(BAD_INCISIONS[args.bad]) if args.bad else {}
+    table: dict = {}
+    for stage in args.stages:
+        for sector in (check_sector(int(s) if s.isdigit() else s) for s in args.sectors):
+            env = gym.make(
+                ENV_ID, stage=stage, obs_mode="state", render_backend="none", control_mode=CONTROL_MODE,
+                target_sector=sector, sector_layout=args.sector_layout, blade_width_mm=args.blade_width_mm,
+                randomize_anatomy=args.randomize_anatomy,
+            )
+            row = dict(episodes=0, success=0, in_target=0, good=0, reasons={}, seconds=0.0)
+            try:
+                for i in range(args.episodes_per_sector):
+                    t0 = time.perf_counter()
+                    seed = args.seed + i
+                    result = run_episode(env, seed, SurgeonParams(seed=seed, **params))
+                    checks = incision_checks(env, result)
+                    row["episodes"] += 1
+                    row["success"] += int(checks["success"][0])
+                    row["in_target"] += int(checks["in_target_sector"][0])
+                    good = bool(torch.stack(list(checks.values())).all())
+                    row["good"] += int(good)
+                    if not good:
+                        for k, v in failure_reasons(env, result).items():
+                            row["reasons"][k] = row["reasons"].get(k, 0) + int(v[0])
+                        print(f"  {stage} {SECTOR_NAMES[sector]} seed {seed}: not good: "
+                              f"{[k for k, v in failure_reasons(env, result).items() if bool(v[0])]}", flush=True)
+                    row["seconds"] += time.perf_counter() - t0
+            finally:
+                env.close()
+            table[(stage, sector)] = row
+            print(f"{stage} {SECTOR_NAMES[sector]}: {row['success']}/{row['episodes']} success, "
+                  f"{row['in_target']}/{row['episodes']} in target ({row['seconds']:.0f} s)", flush=True)
+    return table
+
+
+def format_table(table: dict) -> str:
+    stages = list(dict.fromkeys(k[0] for k in table))
+    sectors = list(dict.fromkeys(k[1] for k in table))
+    head = f"{'sector':<9}" + "".join(f"  {st + ' success':>18}  {st + ' in target':>20}" for st in stages)
+    lines = [head]
+    for s in sectors:
+        cells = ""
+        for st in stages:
+            r = table[(st, s)]
+            n = max(r["episodes"], 1)
+            cells += f"  {100 * r['success'] / n:>16.0f} %  {100 * r['in_target'] / n:>18.0f} %"
+        lines.append(f"{SECTOR_NAMES[s]:<9}" + cells)
+    lines.append("")
+    lines.append("failure reasons (episodes that were not good, per stage; an episode can have several):")
+    for st in stages:
+        counts: dict = {}
+        for (st2, _), r in table.items():
+            if st2 == st:
+                for k, v in r["reasons"].items():
+                    counts[k] = counts.get(k, 0) + v
+        bad = sum(r["episodes"] - r["good"] for (st2, _), r in table.items() if st2 == st)
+        total = sum(r["episodes"] for (st2, _), r in table.items() if st2 == st)
+        reasons = ", ".join(f"{k} {v}" for k, v in counts.items() if v) or "none"
+        lines.append(f"  {st}: {bad}/{total} not good; {reasons}")
+    return "\n".join(lines)
+
+
+def main(args: Args) -> None:
+    print(format_table(measure(args)))
+
+
+if __name__ == "__main__":
+    import tyro
+
+    main(tyro.cli(Args))
