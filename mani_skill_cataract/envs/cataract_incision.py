@@ -469,7 +469,7 @@ class CataractIncisionEnv(BaseEnv):
             extra.update(
                 tissue_removed=(self.tissue.cut_count + self.tissue.torn_count).to(torch.float32),
                 tissue_stress_m3=self.tissue.stress_m3.to(torch.float32),
-                tip_depth_m=-self.eye.surface_distance_m(self.agent.tcp_pose.p[:, None])[:, :1].to(torch.float32),
+                tip_depth_m=-self._tool_state()[1][:, :1].to(torch.float32),  # the edge's first point is the tip
             )
         return extra
 
@@ -490,34 +490,26 @@ class CataractIncisionEnv(BaseEnv):
     def evaluate(self) -> dict:
         if self.tissue is None:
             return dict()
-        t, w, dev = self.tissue, self._wound, self.device
+        t, dev = self.tissue, self.device
         removed = t.cut_count + t.torn_count
         wrong = removed[:, list(WRONG_TISSUES[self.stage])].sum(1) > 0
-        flags = self._flags
+        flags = self._flags.clone()  # info must not change when the env steps on
         if self.stage == "low_poly":
             complete = self._opened.clone()
         else:
             complete = self._opened & (self.edge_to_eye_distance() > 0)  # high poly: the blade withdrawn too
         success = complete & ~wrong & ~flags.any(1)
         fail = wrong | (flags & self.technique_rules.terminal_mask.to(dev)).any(1)
-        phi = angle_about_axis(w["external_center_m"])
-        sector = self.sector_layout.sector_of(phi)
-        # Measures of a wound that is not there yet read 0 (sector and half read -1 then), not NaN: NaN != NaN
-        # breaks every equality check on info (gymnasium's check_env, replays compared step by step).
-        mm = lambda x: torch.nan_to_num(x * 1e3, nan=0.0).to(torch.float32)  # noqa: E731
         info = dict(
             success=success, fail=fail,
             stage=torch.full((self.num_envs,), STAGES.index(self.stage), dtype=torch.int64, device=dev),
-            sector=sector, half=half_of_sector(sector), target_sector=self._target.clone(),
-            in_target_sector=sector == self._target, incision_opened=self._opened.clone(),
-            wound_phi_deg=torch.nan_to_num(torch.rad2deg(phi), nan=0.0).to(torch.float32),
-            entry_inside_limbus_mm=mm(self._entry_inside_limbus_m()),
-            external_width_mm=mm(w["external_width_m"]), internal_width_mm=mm(w["internal_width_m"]),
-            tunnel_length_mm=mm(w["tunnel_length_m"]), chamber_depth_mm=mm(self._chamber_depth),
-            perforations=w["internal_perforations"].clone(), blade_angle_deg=torch.rad2deg(self._blade_angle()).to(torch.float32),
+            target_sector=self._target.clone(), in_target_sector=self._wound_info["sector"] == self._target,
+            incision_opened=self._opened.clone(), **self._wound_info,
+            chamber_depth_mm=(self._chamber_depth * 1e3).to(torch.float32),
+            blade_angle_deg=torch.rad2deg(self._blade_angle()).to(torch.float32),
         )
         for i, name in enumerate(TECHNIQUE_FLAGS):
-            info[f"technique_{name}"] = flags[:, i].clone()
+            info[f"technique_{name}"] = flags[:, i]
         info.update(
             tissue_cut=t.cut_count.clone(), tissue_torn=t.torn_count.clone(), tissue_cut_step=t.step_cut.clone(),
             tissue_torn_step=t.step_torn.clone(), tissue_stress_m3=t.stress_m3.to(torch.float32),
@@ -564,6 +556,7 @@ class CataractIncisionEnv(BaseEnv):
         empty = surface_voxels(self.tissue, *self.tissue.removed_pairs(torch.zeros(0, dtype=torch.int64)))
         self._surface = dict(empty)
         self._wound = measure_openings(self.tissue.grid, empty, B)
+        self._refresh_wound_info()
 
     def _forget_wound(self, envs: torch.Tensor) -> None:
         """Drop the collected opening voxels of ``envs`` (reset, or about to be restored)."""
@@ -590,6 +583,23 @@ class CataractIncisionEnv(BaseEnv):
             subset[name] = (torch.searchsorted(envs, env[sel]), ijk[sel])
         for k, v in measure_openings(self.tissue.grid, subset, len(envs)).items():
             self._wound[k][envs] = v
+        self._refresh_wound_info()
+
+    def _refresh_wound_info(self) -> None:
+        """The wound's entries of ``info`` (mm, degrees), rebuilt only when a wound changes."""
+        w = self._wound
+        phi = angle_about_axis(w["external_center_m"])
+        sector = self.sector_layout.sector_of(phi)
+        # Measures of a wound that is not there yet read 0 (sector and half read -1 then), not NaN: NaN != NaN
+        # breaks every equality check on info (gymnasium's check_env, replays compared step by step).
+        mm = lambda x: torch.nan_to_num(x * 1e3, nan=0.0).to(torch.float32)  # noqa: E731
+        self._wound_info = dict(
+            sector=sector, half=half_of_sector(sector),
+            wound_phi_deg=torch.nan_to_num(torch.rad2deg(phi), nan=0.0).to(torch.float32),
+            entry_inside_limbus_mm=mm(self._entry_inside_limbus_m()),
+            external_width_mm=mm(w["external_width_m"]), internal_width_mm=mm(w["internal_width_m"]),
+            tunnel_length_mm=mm(w["tunnel_length_m"]), perforations=w["internal_perforations"].clone(),
+        )
 
     def _entry_inside_limbus_m(self) -> torch.Tensor:
         return self.eye.limbus_radius_m.to(torch.float32) - self._wound["external_center_m"][:, :2].norm(dim=1)
@@ -618,6 +628,11 @@ class CataractIncisionEnv(BaseEnv):
         env, ids = t.step_removed()
         if ids.numel():
             self._measure_wound(self._add_wound(env, ids))
+        elif not self.gpu_sim_enabled and not bool(self._opened.any()) and bool((self._tool_state()[1] > 0).all()):
+            # Nothing removed and the whole edge outside the eye before any opening: no measure or rule can change.
+            # (A host sync, so on the CPU only; the GPU batch is checked in full every step.)
+            self._new_flags.zero_()
+            return
         w = self._wound
         width = self.agent.blade.width_m
         self._opened |= w["internal_width_m"] >= OPENED_WIDTH_FRACTION * width
