@@ -38,8 +38,13 @@ def test_a_regular_wheel_install_finds_the_assets(tmp_path):
     )
     (wheel,) = wheel_dir.glob("mani_skill_cataract-*.whl")
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)], check=True)
+    # Every package of the source tree must be in the wheel (setup.cfg lists them by hand).
+    packages = sorted(".".join(f.parent.relative_to(REPO).parts) for f in (REPO / "mani_skill_cataract").rglob("__init__.py"))
     probe = (
-        "import json, mani_skill_cataract.paths as p;"
+        "import importlib, json, mani_skill_cataract.paths as p;"
+        # Each from the wheel, not from this checkout (an editable install would also serve a package left out).
+        f"outside = [n for n in {packages!r} if not importlib.import_module(n).__file__.startswith({str(site)!r})];"
+        "assert not outside, ('not in the wheel', outside);"
         "m = json.loads((p.ASSET_DIR / 'MANIFEST.json').read_text());"
         "missing = [k for k in m if not (p.ASSET_DIR / k).is_file()];"
         "print(p.ASSET_DIR); assert not missing, missing"

@@ -74,7 +74,7 @@ def _measurements(**changes):
         blade_angle_rad=torch.tensor([math.radians(25.0)]), tip_in_cornea=torch.tensor([True]),
         perforations=torch.tensor([1]), chamber_depth_m=torch.tensor([0.5e-3]), torn=torch.tensor([0]),
     )
-    m.update({k: torch.tensor([v]) if not isinstance(v, (float,)) or k not in ("blade_width_m", "voxel_size_m") else v for k, v in changes.items()})
+    m.update({k: v if k in ("blade_width_m", "voxel_size_m") else torch.tensor([v]) for k, v in changes.items()})
     return m
 
 

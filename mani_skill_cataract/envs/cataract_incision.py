@@ -492,14 +492,14 @@ class CataractIncisionEnv(BaseEnv):
             return dict()
         t, dev = self.tissue, self.device
         removed = t.cut_count + t.torn_count
-        wrong = removed[:, list(WRONG_TISSUES[self.stage])].sum(1) > 0
+        wrong = removed.index_select(1, self._wrong_labels).sum(1) > 0
         flags = self._flags.clone()  # info must not change when the env steps on
         if self.stage == "low_poly":
             complete = self._opened.clone()
         else:
             complete = self._opened & (self.edge_to_eye_distance() > 0)  # high poly: the blade withdrawn too
         success = complete & ~wrong & ~flags.any(1)
-        fail = wrong | (flags & self.technique_rules.terminal_mask.to(dev)).any(1)
+        fail = wrong | (flags & self._terminal_flags).any(1)
         info = dict(
             success=success, fail=fail,
             stage=torch.full((self.num_envs,), STAGES.index(self.stage), dtype=torch.int64, device=dev),
@@ -529,7 +529,7 @@ class CataractIncisionEnv(BaseEnv):
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         p, t = self.reward_params, self.tissue
-        correct = (t.step_cut[:, list(CORNEA_LAYERS)].sum(1) > 0) & ~self._opened
+        correct = (t.step_cut.index_select(1, self._cornea_labels).sum(1) > 0) & ~self._opened
         centre = self.eye.cornea_center_m
         delta_d_mm = 1e3 * ((self._tcp_before[:, :3] - centre).norm(dim=1) - (self.agent.tcp_pose.p - centre).norm(dim=1))
         shaping = -p["reward_time_penalty"] + p["reward_distance_per_mm"] * delta_d_mm
@@ -551,9 +551,14 @@ class CataractIncisionEnv(BaseEnv):
         self._new_flags = torch.zeros_like(self._flags)  # raised this step (reward)
         self._opened = torch.zeros(B, dtype=torch.bool, device=dev)
         self._chamber_depth = torch.zeros(B, dtype=torch.float32, device=dev)  # deepest so far (m)
+        # Made once, not every step.
+        self._wrong_labels = torch.tensor([int(x) for x in WRONG_TISSUES[self.stage]], device=dev)
+        self._cornea_labels = torch.tensor([int(x) for x in CORNEA_LAYERS], device=dev)
+        self._terminal_flags = self.technique_rules.terminal_mask.to(dev)
         # The openings' voxels (removed corneal surface voxels), collected as steps remove them: measuring the
         # wound then never revisits the whole cut.
-        empty = surface_voxels(self.tissue, *self.tissue.removed_pairs(torch.zeros(0, dtype=torch.int64)))
+        none = torch.zeros(0, dtype=torch.int64, device=dev)
+        empty = surface_voxels(self.tissue, none, none)
         self._surface = dict(empty)
         self._wound = measure_openings(self.tissue.grid, empty, B)
         self._refresh_wound_info()

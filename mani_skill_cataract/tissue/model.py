@@ -126,18 +126,11 @@ def quat_to_matrix(q: torch.Tensor, coef: torch.Tensor | None = None, eye: torch
     return torch.tensordot(q.unsqueeze(-1) * q.unsqueeze(-2), coef, dims=2).add_(eye)
 
 
-def slerp(q0: torch.Tensor, q1: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """Spherical interpolation of (B, 4) quaternions at fractions t (S,) -> (B, S, 4)."""
-    dot = (q0 * q1).sum(-1)
-    weights = torch.stack([1 - t, t])[None, :, :, None]
-    theta = torch.acos(dot.abs().clamp(max=1.0))
-    return _slerp(torch.stack([q0, q1], 1), dot, theta, weights, _FLIP_SECOND.to(q0.device))
-
-
-def _slerp(q: torch.Tensor, dot: torch.Tensor, theta: torch.Tensor, weights: torch.Tensor,
-           flip: torch.Tensor) -> torch.Tensor:
-    """:func:`slerp` of the (B, 2, 4) pairs ``q`` given their (B,) dot products, their (B,) half-angles
-    ``acos(|dot|)``, the fractions of each, ``stack([1 - t, t])`` as (1, 2, S, 1), and ``[[1], [-1]]``."""
+def slerp(q: torch.Tensor, dot: torch.Tensor, theta: torch.Tensor, weights: torch.Tensor,
+          flip: torch.Tensor) -> torch.Tensor:
+    """Spherical interpolation of the (B, 2, 4) quaternion pairs ``q`` -> (B, S, 4), given their (B,) dot
+    products, their (B,) half-angles ``acos(|dot|)``, the fractions of each, ``stack([1 - t, t])`` as
+    (1, 2, S, 1), and ``[[1], [-1]]``."""
     q = q * torch.where(dot[:, None, None] < 0, flip, 1.0)  # the shorter way round
     theta = theta[:, None, None, None]  # (B, 1, 1, 1)
     sin = torch.sin(theta)
@@ -249,7 +242,7 @@ class TissueModel:
             t = torch.linspace(0.0, 1.0, substeps + 1, dtype=torch.float64, device=self.device)
             self._fractions[substeps] = (t[None, :, None, None], torch.stack([1 - t, t])[None, :, :, None])
         t, weights = self._fractions[substeps]
-        rot = quat_to_matrix(_slerp(q, dot, half_turn, weights, self._flip), *self._quat)  # (B, S+1, 3, 3)
+        rot = quat_to_matrix(slerp(q, dot, half_turn, weights, self._flip), *self._quat)  # (B, S+1, 3, 3)
         pts = (p0 + t * shift) + edge @ rot.transpose(-1, -2)  # (B, S+1, K, 3)
         s1, k = pts.shape[1:3]
         local = (pts[:, 1:] - pts[:, :-1]) @ rot[:, 1:]  # (B, S, K, 3): the motion in the blade's frame
