@@ -9,6 +9,7 @@ import torch
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
 from mani_skill_cataract.tissue.grid import STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
+from mani_skill_cataract.tissue.arrays import BACKENDS
 from mani_skill_cataract.tissue.model import TissueModel
 
 MM = 1e-3
@@ -179,3 +180,48 @@ def test_reset_clears_only_the_given_environments():
     assert int(model.removed[1].abs().sum()) == 0 and int(model.cut_count[1].sum()) == 0
     assert int(model.cut_count[0].sum()) > 0 and torch.equal(model.removed[0], model.removed[2])
 
+
+
+def _random_walk(steps: int, seed: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Pose pairs of 2 envs wandering into the slab: forward, sideways, up and down, turning a few degrees a
+    step; the second env also descends face first, so it presses and tears."""
+    g = torch.Generator().manual_seed(seed)
+    u = lambda *shape: torch.rand(*shape, generator=g, dtype=torch.float64) * 2 - 1  # noqa: E731
+    p = torch.tensor([[-0.4, 0.0, 0.0], [1.0, 0.0, 0.7]], dtype=torch.float64) * MM
+    q = torch.tensor([IDENTITY, IDENTITY], dtype=torch.float64)
+    out = []
+    for _ in range(steps):
+        dp = torch.stack([0.1 + 0.1 * u(2), 0.05 * u(2), torch.tensor([0.03, -0.06], dtype=torch.float64) + 0.02 * u(2)], 1) * MM
+        half = 0.5 * math.radians(3.0) * u(2, 3)  # small turns about a random axis
+        dq = torch.cat([torch.ones(2, 1, dtype=torch.float64), half], 1)
+        dq = dq / dq.norm(dim=1, keepdim=True)
+        w1, v1 = dq[:, :1], dq[:, 1:]
+        w2, v2 = q[:, :1], q[:, 1:]
+        q_new = torch.cat([w1 * w2 - (v1 * v2).sum(1, keepdim=True), w1 * v2 + w2 * v1 + torch.cross(v1, v2, dim=1)], 1)
+        before = torch.cat([p, q], 1)
+        p, q = p + dp, q_new / q_new.norm(dim=1, keepdim=True)
+        out.append((before, torch.cat([p, q], 1)))
+    return out
+
+
+def test_the_numpy_and_torch_backends_cut_and_tear_the_same_voxels():
+    """On the CPU the step runs on NumPy views of the state, on CUDA on torch: both give the same state."""
+    grid = slab_grid(0.05 * MM)
+    models = {b: TissueModel(grid, BLADE, 2, backend=b) for b in BACKENDS}
+    assert models["numpy"].ops.name == "numpy" and models["torch"].ops.name == "torch"
+    for before, after in _random_walk(30, seed=1):
+        for m in models.values():
+            m.step(before, after)
+        a, b = models.values()
+        assert torch.equal(a.removed, b.removed)
+        for name in ("cut_count", "torn_count", "step_cut", "step_torn"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), name
+        assert torch.allclose(a.stress_m3, b.stress_m3, rtol=1e-12, atol=0)
+        assert all(torch.equal(x, y) for x, y in zip(a.step_removed(), b.step_removed()))
+    m = models["numpy"]
+    assert int(m.cut_count[0].sum()) > 100 and int(m.torn_count[1].sum()) > 0  # the walk did cut, and tear
+
+
+def test_a_wrong_backend_is_refused_with_the_accepted_ones():
+    with pytest.raises(ValueError, match=r"backend='cupy' is not accepted; use one of \('numpy', 'torch'\) or None"):
+        TissueModel(slab_grid(0.1 * MM), BLADE, 1, backend="cupy")

@@ -69,7 +69,8 @@ cornea so far; ``perforations``; ``blade_angle_deg``: blade plane to iris plane 
 from __future__ import annotations
 
 import math
-from typing import Any
+from types import MappingProxyType
+from typing import Any, Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -94,7 +95,7 @@ from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
-from mani_skill_cataract.tissue.wound import measure_openings, surface_voxels, wound_geometry
+from mani_skill_cataract.tissue.wound import OPENINGS, measure_opening, measure_openings, surface_voxels, tunnel_length, wound_geometry
 
 # Default control mode per stage: the low-poly stage has fewer degrees of freedom (the paper's curriculum).
 STAGE_CONTROL_MODE = {"low_poly": "pd_ee_delta_pos", "high_poly": "pd_ee_delta_pose"}
@@ -138,7 +139,8 @@ class CataractIncisionEnv(BaseEnv):
     SUPPORTED_ROBOTS = ["keratome", "keratome_2.4mm", "keratome_2.2mm"]
     SUPPORTED_REWARD_MODES = ["dense", "normalized_dense", "sparse", "none"]
     agent: Keratome
-    _edge_cache: tuple[torch.Tensor, torch.Tensor] | None = None  # see _tool_state
+    _pose_cache: Mapping = MappingProxyType({})  # see _per_pose; a dict of its own inside step() and reset()
+    _hold_tool_state = False  # inside step() or reset(): the tool does not move after the physics
 
     def __init__(
         self,
@@ -277,7 +279,6 @@ class CataractIncisionEnv(BaseEnv):
         self.scene.add_directional_light([-0.5, -0.3, -0.4], [0.35, 0.35, 0.4])
 
     def _load_scene(self, options: dict):
-        self._edge_cache = None  # a new eye
         if self.randomize_anatomy:
             params = [
                 EyeParams.sample(np.random.default_rng(int(self._batched_episode_rng[i].randint(2**31))), fixed=self.eye_overrides)
@@ -448,6 +449,7 @@ class CataractIncisionEnv(BaseEnv):
             dim=1,
         )
         self.agent.reset(qpos)
+        self._pose_cache = {}  # the tool moved
         if self.tissue is not None:
             self.tissue.reset(env_idx)
             self._repaint_wound(env_idx.tolist())
@@ -458,10 +460,10 @@ class CataractIncisionEnv(BaseEnv):
                 x[env_idx] = False
             self._chamber_depth[env_idx] = 0.0
             self._forget_wound(env_idx)
-            self._measure_wound(env_idx)
+            self._measure_wound(dict.fromkeys(OPENINGS, env_idx))
 
     def _get_obs_extra(self, info: dict):
-        extra = dict(tcp_pose=self.agent.tcp_pose.raw_pose, edge_to_eye_distance_m=self.edge_to_eye_distance()[:, None])
+        extra = dict(tcp_pose=self._tool_state()[0], edge_to_eye_distance_m=self.edge_to_eye_distance()[:, None])
         if self.observe_target and self.tissue is not None:
             extra["target_sector"] = torch.nn.functional.one_hot(self._target, len(SECTOR_NAMES)).to(torch.float32)
         if self.tissue is not None and self.obs_mode_struct.use_state:
@@ -475,17 +477,31 @@ class CataractIncisionEnv(BaseEnv):
 
     def edge_to_eye_distance(self) -> torch.Tensor:
         """(B,) signed distance (m) from the blade's sharp edge to the eye's outer surface."""
-        return self._tool_state()[1].min(dim=1).values
+        return self._per_pose("edge_distance", lambda: self._tool_state()[1].min(dim=1).values)
 
     def _tool_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The tip's raw pose (B, 7) and the signed distances (B, K) of the sharp edge's points (tip first) to the
-        eye's surface. Observation, rules and success all ask for them each step: computed once per tool pose."""
-        raw = self.agent.tcp.pose.raw_pose
-        if self._edge_cache is not None and torch.equal(self._edge_cache[0], raw):
-            return self._edge_cache
-        pts = self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE)
-        self._edge_cache = (raw.clone(), self.eye.surface_distance_m(pts))
-        return self._edge_cache
+        eye's surface."""
+
+        def read():
+            raw = self.agent.tcp.pose.raw_pose  # ~80 us on the CPU, more than the rest
+            return raw, self.eye.surface_distance_m(self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE, raw))
+
+        return self._per_pose("tool", read)
+
+    def _per_pose(self, key: str, compute):
+        """A value that depends on the tool's pose alone.
+
+        Observation, rules, reward and success all ask for these: within a step (after the physics) or a reset
+        each is computed once, since the tool cannot move until it ends; outside those (say, a call after moving
+        the robot by hand) every call computes it afresh.
+        """
+        value = self._pose_cache.get(key)
+        if value is None:
+            value = compute()
+            if self._hold_tool_state:
+                self._pose_cache[key] = value
+        return value
 
     def evaluate(self) -> dict:
         if self.tissue is None:
@@ -531,7 +547,7 @@ class CataractIncisionEnv(BaseEnv):
         p, t = self.reward_params, self.tissue
         correct = (t.step_cut.index_select(1, self._cornea_labels).sum(1) > 0) & ~self._opened
         centre = self.eye.cornea_center_m
-        delta_d_mm = 1e3 * ((self._tcp_before[:, :3] - centre).norm(dim=1) - (self.agent.tcp_pose.p - centre).norm(dim=1))
+        delta_d_mm = 1e3 * ((self._tcp_before[:, :3] - centre).norm(dim=1) - (self._tool_state()[0][:, :3] - centre).norm(dim=1))
         shaping = -p["reward_time_penalty"] + p["reward_distance_per_mm"] * delta_d_mm
         reward = torch.where(correct, torch.full_like(shaping, p["reward_correct"]), shaping)
         reward = torch.where(info["fail"], torch.full_like(reward, p["reward_fail"]), reward)
@@ -561,6 +577,7 @@ class CataractIncisionEnv(BaseEnv):
         empty = surface_voxels(self.tissue, none, none)
         self._surface = dict(empty)
         self._wound = measure_openings(self.tissue.grid, empty, B)
+        self._centres = {name: self._wound[f"{name}_center_m"].double() for name in OPENINGS}  # the tunnel's ends
         self._refresh_wound_info()
 
     def _forget_wound(self, envs: torch.Tensor) -> None:
@@ -569,26 +586,35 @@ class CataractIncisionEnv(BaseEnv):
             keep = ~torch.isin(env, envs)
             self._surface[name] = (env[keep], ijk[keep])
 
-    def _add_wound(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
-        """Collect the opening voxels among removed voxels (env, ids); returns the envs whose openings grew."""
+    def _add_wound(self, env: torch.Tensor, ids: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Collect the opening voxels among removed voxels (env, ids); returns, per opening, the envs it grew in."""
         new = surface_voxels(self.tissue, env, ids)
         for name, (e, ijk) in new.items():
             old_e, old_ijk = self._surface[name]
             self._surface[name] = (torch.cat([old_e, e]), torch.cat([old_ijk, ijk]))
-        return torch.unique(torch.cat([e for e, _ in new.values()]))
+        return {name: e for name, (e, _) in new.items()}
 
-    def _measure_wound(self, envs: torch.Tensor) -> None:
-        """Re-measure the wound of ``envs`` from their opening voxels; the other envs keep their values."""
-        envs = torch.unique(torch.as_tensor(envs, dtype=torch.int64, device=self.device))
-        if not envs.numel():
-            return
-        subset = {}
-        for name, (env, ijk) in self._surface.items():
+    def _measure_wound(self, grown: dict[str, torch.Tensor]) -> None:
+        """Re-measure the openings that changed (opening name -> env indices, repeats allowed) from their voxels;
+        the others keep their values. Only the changed ones: the internal opening's perforation count is the
+        dearest measure, and the external opening grows for many steps before the chamber is reached."""
+        changed = []
+        for name, envs in grown.items():
+            envs = torch.unique(torch.as_tensor(envs, dtype=torch.int64, device=self.device))
+            if not envs.numel():
+                continue
+            env, ijk = self._surface[name]
             sel = torch.isin(env, envs)
-            subset[name] = (torch.searchsorted(envs, env[sel]), ijk[sel])
-        for k, v in measure_openings(self.tissue.grid, subset, len(envs)).items():
-            self._wound[k][envs] = v
-        self._refresh_wound_info()
+            for k, v in measure_opening(self.tissue.grid, name, torch.searchsorted(envs, env[sel]), ijk[sel], len(envs)).items():
+                if k.endswith("_center_m"):
+                    self._centres[name][envs] = v
+                    v = v.to(torch.float32)
+                self._wound[k][envs] = v
+            changed.append(envs)
+        if changed:
+            envs = torch.unique(torch.cat(changed))
+            self._wound["tunnel_length_m"][envs] = tunnel_length(self._centres["external"][envs], self._centres["internal"][envs])
+            self._refresh_wound_info()
 
     def _refresh_wound_info(self) -> None:
         """The wound's entries of ``info`` (mm, degrees), rebuilt only when a wound changes."""
@@ -598,22 +624,25 @@ class CataractIncisionEnv(BaseEnv):
         # Measures of a wound that is not there yet read 0 (sector and half read -1 then), not NaN: NaN != NaN
         # breaks every equality check on info (gymnasium's check_env, replays compared step by step).
         mm = lambda x: torch.nan_to_num(x * 1e3, nan=0.0).to(torch.float32)  # noqa: E731
+        # m, NaN without an external opening: the rules read it every step
+        self._entry_inside_limbus = self.eye.limbus_radius_m.to(torch.float32) - w["external_center_m"][:, :2].norm(dim=1)
         self._wound_info = dict(
             sector=sector, half=half_of_sector(sector),
             wound_phi_deg=torch.nan_to_num(torch.rad2deg(phi), nan=0.0).to(torch.float32),
-            entry_inside_limbus_mm=mm(self._entry_inside_limbus_m()),
+            entry_inside_limbus_mm=mm(self._entry_inside_limbus),
             external_width_mm=mm(w["external_width_m"]), internal_width_mm=mm(w["internal_width_m"]),
             tunnel_length_mm=mm(w["tunnel_length_m"]), perforations=w["internal_perforations"].clone(),
         )
 
-    def _entry_inside_limbus_m(self) -> torch.Tensor:
-        return self.eye.limbus_radius_m.to(torch.float32) - self._wound["external_center_m"][:, :2].norm(dim=1)
-
     def _blade_angle(self) -> torch.Tensor:
         """(B,) angle (rad) between the blade's plane and the iris plane: that of its face normal to the axis."""
-        w, x, y, _ = self._tool_state()[0][:, 3:].unbind(-1)
-        normal_z = 1 - 2 * (x * x + y * y)  # z component of the tool's +z axis (the face normal) in the world
-        return torch.acos(torch.clamp(normal_z.abs(), max=1.0))
+
+        def angle():
+            w, x, y, _ = self._tool_state()[0][:, 3:].unbind(-1)
+            normal_z = 1 - 2 * (x * x + y * y)  # z component of the tool's +z axis (the face normal) in the world
+            return torch.acos(torch.clamp(normal_z.abs(), max=1.0))
+
+        return self._per_pose("blade_angle", angle)
 
     def _tip_in_eye(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(B,) bool: the tip is in the cornea; (B,) m: its depth below the posterior cornea (0 unless inside it)."""
@@ -646,7 +675,7 @@ class CataractIncisionEnv(BaseEnv):
         if self.stage == "low_poly":
             return  # lenient: no technique rules
         now = self.technique_rules.violations(
-            entry_inside_limbus_m=self._entry_inside_limbus_m(),
+            entry_inside_limbus_m=self._entry_inside_limbus,
             limbus_cut=(t.cut_count + t.torn_count)[:, int(Tissue.LIMBUS)],
             opened=self._opened, withdrawn=self._opened & (self.edge_to_eye_distance() > 0), tunnel_length_m=w["tunnel_length_m"],
             external_width_m=w["external_width_m"], internal_width_m=w["internal_width_m"],
@@ -669,10 +698,11 @@ class CataractIncisionEnv(BaseEnv):
             self._tcp_before = self.agent.tcp_pose.raw_pose.clone()
 
     def _after_control_step(self):
+        self._pose_cache = {}  # the physics moved the tool
         if self.tissue is not None:
             if self.gpu_sim_enabled:
                 self.scene._gpu_fetch_all()  # ManiSkill fetches only after this hook
-            self.tissue.step(self._tcp_before, self.agent.tcp_pose.raw_pose)
+            self.tissue.step(self._tcp_before, self._tool_state()[0])
             self._update_incision()
             if self._render_device is not None:
                 env, ids = self.tissue.step_removed()
@@ -698,6 +728,7 @@ class CataractIncisionEnv(BaseEnv):
     def set_state_dict(self, state: dict, env_idx: torch.Tensor | None = None):
         tissue, task = state.get("tissue"), state.get("task")
         super().set_state_dict({k: v for k, v in state.items() if k not in ("tissue", "task")}, env_idx)
+        self._pose_cache = {}  # the tool moves
         if self.tissue is None or tissue is None:
             return
         idx = slice(None) if env_idx is None else env_idx
@@ -718,7 +749,7 @@ class CataractIncisionEnv(BaseEnv):
         envs = envs.to(self.device)
         self._forget_wound(envs)
         self._add_wound(*t.removed_pairs(envs))
-        self._measure_wound(envs)
+        self._measure_wound(dict.fromkeys(OPENINGS, envs))
         if task is not None:
             self._target[idx] = rows(task["target_sector"], torch.int64)[:, 0]
             self._flags[idx] = rows(task["flags"], torch.int16).bool()
@@ -757,11 +788,19 @@ class CataractIncisionEnv(BaseEnv):
             # gymnasium's contract (check_env, env.np_random): a seeded reset seeds np_random. BaseEnv.reset
             # keeps its own RNGs and never calls gym.Env.reset.
             self._np_random, self._np_random_seed = gym.utils.seeding.np_random(int(np.ravel(seed)[0]))
-        return super().reset(seed=seed, options=options)
+        return self._holding_tool_state(super().reset, seed=seed, options=options)
 
     def step(self, action):
         if action is not None and not isinstance(action, dict):
             values = torch.as_tensor(action)
             if values.is_floating_point() and not torch.isfinite(values).all():
                 raise ValueError(f"action contains NaN or infinite values: {action}")
-        return super().step(action)
+        return self._holding_tool_state(super().step, action)
+
+    def _holding_tool_state(self, call, *args, **kwargs):
+        """``call`` with what depends on the tool's pose computed at most once per pose (see :meth:`_per_pose`)."""
+        self._hold_tool_state, self._pose_cache = True, {}
+        try:
+            return call(*args, **kwargs)
+        finally:
+            self._hold_tool_state, self._pose_cache = False, {}

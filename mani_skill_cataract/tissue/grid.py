@@ -15,11 +15,13 @@ import functools
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.tissue import Tissue, tissue_at
+from mani_skill_cataract.tissue.arrays import NumpyOps, TorchOps
 
 # Tissue that is stored (and can be cut): everything solid.
 FLUIDS = (Tissue.AIR, Tissue.AQUEOUS, Tissue.VITREOUS)
@@ -74,9 +76,13 @@ class VoxelGrid:
     Voxel (i, j, k) spans ``origin_m + [i, i+1) x [j, j+1) x [k, k+1) * voxel_size_m``. Column ``c = i * ny + j``.
     Runs are sorted by ``key = c * nz + k0``; run ``r`` holds ids ``id0[r] .. id0[r] + length[r] - 1``.
 
-    Lookups go through a per-column index (``col_run``: the column's first run) and a few fixed binary-search
-    steps within the column (columns hold few runs): a search over all runs cost ~0.1 us a point, most of a
-    model step. The index is derived from the runs, not stored.
+    Lookups go through a per-column index (``col_run``: the column's first run; ``col_k_lo``, ``col_k_hi``: the k
+    range its runs cover) and a few fixed binary-search steps within the column (columns hold few runs): a search over all
+    runs cost ~0.1 us a point, most of a model step. Points outside their column's span (air above the eye, most
+    of the blade's blunt samples) skip the search. The index is derived from the runs, not stored.
+
+    The queries (:meth:`voxel_coords`, :meth:`coord_keys`, :meth:`find`) take torch tensors or NumPy arrays (the
+    model's step on the CPU, see :mod:`~mani_skill_cataract.tissue.arrays`) and answer in the same kind.
     """
 
     voxel_size_m: float
@@ -87,7 +93,10 @@ class VoxelGrid:
     run_label: torch.Tensor  # (R,) uint8
     run_id0: torch.Tensor  # (R,) int64
     col_run: torch.Tensor = field(init=False, repr=False, compare=False)  # (nx * ny,) int32
+    col_k_lo: torch.Tensor = field(init=False, repr=False, compare=False)  # (nx * ny,) int32: the column's runs
+    col_k_hi: torch.Tensor = field(init=False, repr=False, compare=False)  # cover k in [k_lo, k_hi)
     key_weights: torch.Tensor = field(init=False, repr=False, compare=False)  # (3,) float64: (ny nz, nz, 1)
+    _views: dict = field(init=False, repr=False, compare=False)  # backend name -> its arrays of the runs
 
     def __post_init__(self):
         nx, ny, nz = self.shape
@@ -98,11 +107,16 @@ class VoxelGrid:
         first = torch.cumsum(per_col, 0) - per_col
         self._last_run = max(len(self.run_key) - 1, 0)
         self.col_run = first.clamp(max=self._last_run).to(torch.int32)
+        col, k0 = self.run_key // nz, self.run_key % nz
+        lo = torch.full((nx * ny,), nz, dtype=torch.int64, device=col.device).scatter_reduce_(0, col, k0, "amin")
+        hi = torch.zeros_like(lo).scatter_reduce_(0, col, k0 + self.run_length, "amax")
+        self.col_k_lo, self.col_k_hi = lo.to(torch.int32), hi.to(torch.int32)  # an empty column's [nz, 0) holds no k
         most = int(per_col.max())
         # Search steps (..., 2, 1) that reach any of a column's runs from its first.
         self._steps = [1 << b for b in reversed(range(max(most - 1, 0).bit_length()))]
         self._shape_f = torch.tensor(self.shape, dtype=torch.float64, device=self.run_key.device)
         self.key_weights = torch.tensor([ny * nz, nz, 1], dtype=torch.float64, device=self.run_key.device)
+        self._views = {}
 
     @property
     def num_voxels(self) -> int:
@@ -120,14 +134,26 @@ class VoxelGrid:
     @property
     def static_bytes(self) -> int:
         """Memory of the runs (shared by all environments)."""
-        runs = (self.run_key, self.run_length, self.run_label, self.run_id0, self.col_run)
+        runs = (self.run_key, self.run_length, self.run_label, self.run_id0, self.col_run, self.col_k_lo, self.col_k_hi)
         return sum(t.numel() * t.element_size() for t in runs)
 
     def to(self, device) -> "VoxelGrid":
         moved = copy.copy(self)  # the index moves with the runs rather than being rebuilt
-        for name in ("origin_m", "run_key", "run_length", "run_label", "run_id0", "col_run", "_shape_f", "key_weights"):
+        for name in _TENSORS:
             setattr(moved, name, getattr(self, name).to(device))
+        moved._views = {}
         return moved
+
+    def arrays(self, ops) -> dict:
+        """The grid's tensors as arrays of backend ``ops`` (views, made once)."""
+        views = self._views.get(ops.name)
+        if views is None:
+            views = self._views[ops.name] = {name: ops.view(getattr(self, name)) for name in _TENSORS}
+        return views
+
+    def _backend(self, a) -> tuple:
+        ops = NumpyOps if isinstance(a, np.ndarray) else TorchOps
+        return ops, self.arrays(ops)
 
     # ------------------------------------------------------------------------------------------- queries
     @single_threaded_on_cpu
@@ -142,42 +168,53 @@ class VoxelGrid:
 
     def voxel_coords(self, points_m: torch.Tensor) -> torch.Tensor:
         """Voxel indices (i, j, k) of float64 world points (..., 3), as whole numbers (in the box or not)."""
-        return torch.floor((points_m - self.origin_m) / self.voxel_size_m)
+        ops, a = self._backend(points_m)
+        return ops.floor((points_m - a["origin_m"]) / self.voxel_size_m)
 
     def coord_keys(self, coords: torch.Tensor) -> torch.Tensor:
         """Voxel keys (int64; -1 outside the grid's box) of :meth:`voxel_coords` (..., 3).
 
         Inside the box ``coords @ key_weights`` is the key (whole numbers well below 2^53: exact).
         """
-        inside = ((coords >= 0) & (coords < self._shape_f)).all(-1)
-        return torch.where(inside, coords @ self.key_weights, -1.0).to(torch.int64)
+        ops, a = self._backend(coords)
+        inside = ((coords >= 0) & (coords < a["_shape_f"])).all(-1)
+        return ops.astype(ops.where(inside, coords @ a["key_weights"], -1.0), ops.int64)
 
     def find(self, key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Voxel ids (int64, -1 where no stored voxel) and runs (int32) of voxel keys (1-D, from :meth:`keys`).
 
         The run of a stored voxel is its own, so ``run_label[run]`` is its label (elsewhere it is some run).
         """
-        run = self.col_run.index_select(0, key.clamp(min=0) // self.shape[2])
+        ops, a = self._backend(key)
+        run_key, nz = a["run_key"], self.shape[2]
+        col = ops.clip(key, lo=0) // nz
+        k = key - col * nz  # -1 outside the box: below every span
+        sel = ops.flatnonzero((k >= ops.take(a["col_k_lo"], col)) & (k < ops.take(a["col_k_hi"], col)))
+        ids, runs = ops.full(len(key), -1, key), ops.full(len(key), 0, a["col_run"])
+        key, run = ops.take(key, sel), ops.take(a["col_run"], ops.take(col, sel))
         for step in self._steps:  # to the column's last run that starts at or before the key
-            cand = (run + step).clamp_(max=self._last_run)
-            run = torch.where(self.run_key.index_select(0, cand) <= key, cand, run)
-        offset = key - self.run_key.index_select(0, run)
-        hit = (offset >= 0) & (offset < self.run_length.index_select(0, run))
-        return torch.where(hit, self.run_id0.index_select(0, run) + offset, -1), run
+            cand = ops.clip(run + step, hi=self._last_run)
+            run = ops.where(ops.take(run_key, cand) <= key, cand, run)
+        offset = key - ops.take(run_key, run)
+        hit = (offset >= 0) & (offset < ops.take(a["run_length"], run))
+        ids[sel] = ops.where(hit, ops.take(a["run_id0"], run) + offset, -1)
+        runs[sel] = run
+        return ids, runs
 
-    def _run_of(self, ids: torch.Tensor) -> torch.Tensor:
+    def run_of(self, ids: torch.Tensor) -> torch.Tensor:
+        """Runs (int64) of voxel ids (all >= 0)."""
         return torch.searchsorted(self.run_id0, ids, right=True) - 1
 
     @single_threaded_on_cpu
     def labels(self, ids: torch.Tensor) -> torch.Tensor:
         """Tissue labels (uint8) of voxel ids (all >= 0)."""
-        return self.run_label[self._run_of(ids)]
+        return self.run_label[self.run_of(ids)]
 
     @single_threaded_on_cpu
     def indices(self, ids: torch.Tensor) -> torch.Tensor:
         """Voxel indices (i, j, k) (int64, (..., 3)) of voxel ids (all >= 0)."""
         nx, ny, nz = self.shape
-        run = self._run_of(ids)
+        run = self.run_of(ids)
         key = self.run_key[run] + (ids - self.run_id0[run])
         k = key % nz
         col = key // nz
@@ -287,6 +324,9 @@ class VoxelGrid:
             return torch.stack([shell, iris, lens], dim=-2)[0]
 
         return cls.from_columns(h, origin, (n_xy, n_xy, nz), lambda p: tissue_at(g, p), candidates, device=device)
+
+
+_TENSORS = ("origin_m", "run_key", "run_length", "run_label", "run_id0", "col_run", "col_k_lo", "col_k_hi", "_shape_f", "key_weights")
 
 
 def _estimate_voxels(g: EyeGeometry, r_box: float, h: float) -> float:

@@ -14,7 +14,8 @@ Per environment the state is one bit per stored voxel (removed or not) plus cumu
 3. **tears**: where a tissue's stress exceeds its threshold (:data:`TEAR_THRESHOLD_M3`), the voxels under the
    pressing samples are removed and counted as torn.
 
-Removed voxels no longer resist the blade. Everything is batched torch on the env's device.
+Removed voxels no longer resist the blade. The state is batched torch on the env's device; the step runs on
+NumPy views of it on the CPU, where torch's per-call cost would dominate (:mod:`~mani_skill_cataract.tissue.arrays`).
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import torch
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy.tissue import Tissue
+from mani_skill_cataract.tissue.arrays import ops_for
 from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
 
 NUM_LABELS = len(Tissue)
@@ -54,7 +56,8 @@ def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.
     """Tool-frame samples of the blade for a voxel size (float64 numpy -> torch).
 
     ``edge`` (K, 3) points along both sharp edges at most half a voxel apart, with ``edge_normal`` (K, 3) their
-    outward in-plane normals; ``blunt`` (M, 3) mid-plane samples of the blunt parts with ``blunt_volume`` (M,)
+    outward in-plane normals; ``corners`` (3, 3) the tip and the two shoulders, whose triangle holds the edges;
+    ``blunt`` (M, 3) mid-plane samples of the blunt parts with ``blunt_volume`` (M,)
     the blade volume (m^3) each stands for.
     """
     h = voxel_size_m
@@ -91,14 +94,15 @@ def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.
     shaft_vol = np.full(n_shaft, math.pi * cap.radius_m**2 * np.linalg.norm(cap.p1 - cap.p0) / n_shaft)
     as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
     return dict(
-        edge=as_t(edge), edge_normal=as_t(edge_normal),
+        edge=as_t(edge), edge_normal=as_t(edge_normal), corners=as_t(np.stack([edges[0, 0], edges[0, 1], edges[1, 1]])),
         blunt=as_t(np.concatenate([plate, shaft])), blunt_volume=as_t(np.concatenate([plate_vol, shaft_vol])),
     )
 
 
 def _quat_matrix_coefficients() -> torch.Tensor:
-    """(4, 4, 3, 3): the rotation matrix's entries minus the identity's, as combinations of q_a q_b (wxyz)."""
-    c = torch.zeros(4, 4, 3, 3, dtype=torch.float64)
+    """(16, 18): the entries of a rotation matrix and of its transpose, minus the identity's, as combinations of
+    the products q_a q_b (wxyz), flat."""
+    c = torch.zeros(4, 4, 2, 3, 3, dtype=torch.float64)
     w, x, y, z = range(4)
     for (i, j), terms in {
         (0, 0): [(-2, y, y), (-2, z, z)], (0, 1): [(2, x, y), (-2, w, z)], (0, 2): [(2, x, z), (2, w, y)],
@@ -106,48 +110,54 @@ def _quat_matrix_coefficients() -> torch.Tensor:
         (2, 0): [(2, x, z), (-2, w, y)], (2, 1): [(2, y, z), (2, w, x)], (2, 2): [(-2, x, x), (-2, y, y)],
     }.items():
         for coef, a, b in terms:
-            c[a, b, i, j] = coef
-    return c
+            c[a, b, 0, i, j] = coef
+            c[a, b, 1, j, i] = coef
+    return c.reshape(16, 18)
 
 
 _QUAT_COEFFICIENTS = _quat_matrix_coefficients()
-_EYE = torch.eye(3, dtype=torch.float64)
-_FLIP_SECOND = torch.tensor([[1.0], [-1.0]], dtype=torch.float64)
 
 
-def quat_to_matrix(q: torch.Tensor, coef: torch.Tensor | None = None, eye: torch.Tensor | None = None) -> torch.Tensor:
-    """(..., 4) wxyz unit quaternions -> (..., 3, 3); ``coef``/``eye``: the constants on q's device, if at hand.
+def quat_to_matrices(q, coef, eye):
+    """(..., 4) wxyz unit quaternions -> (..., 2, 3, 3): the rotation matrices and their transposes, given
+    :func:`_quat_matrix_coefficients` and two identities (2, 3, 3) as arrays of q's backend.
 
     One product with constant coefficients instead of some thirty small ops, equal to the usual
-    ``1 - 2 (y y + z z)``, ``2 (x y - w z)``, ... to the bit: each entry sums two products scaled by 2 (exact).
+    ``1 - 2 (y y + z z)``, ``2 (x y - w z)``, ... to the bit: each entry sums two products scaled by 2 (exact),
+    and zeros. The transposes come made, rather than as transposed views, which slow every product with them.
     """
-    coef = _QUAT_COEFFICIENTS.to(q.device) if coef is None else coef
-    eye = _EYE.to(q.device) if eye is None else eye
-    return torch.tensordot(q.unsqueeze(-1) * q.unsqueeze(-2), coef, dims=2).add_(eye)
+    lead = tuple(q.shape[:-1])
+    products = (q[..., :, None] * q[..., None, :]).reshape(lead + (16,))
+    return (products @ coef).reshape(lead + (2, 3, 3)) + eye
 
 
-def slerp(q: torch.Tensor, dot: torch.Tensor, theta: torch.Tensor, weights: torch.Tensor,
-          flip: torch.Tensor) -> torch.Tensor:
+def slerp(ops, q, dot, theta, weights, flip):
     """Spherical interpolation of the (B, 2, 4) quaternion pairs ``q`` -> (B, S, 4), given their (B,) dot
     products, their (B,) half-angles ``acos(|dot|)``, the fractions of each, ``stack([1 - t, t])`` as
-    (1, 2, S, 1), and ``[[1], [-1]]``."""
-    q = q * torch.where(dot[:, None, None] < 0, flip, 1.0)  # the shorter way round
+    (1, 2, S, 1), and ``[[1], [-1]]``; ``ops``: the arrays' backend."""
+    q = q * ops.where(dot[:, None, None] < 0, flip, 1.0)  # the shorter way round
     theta = theta[:, None, None, None]  # (B, 1, 1, 1)
-    sin = torch.sin(theta)
+    sin = ops.sin(theta)
     small = sin < 1e-9
-    w = torch.where(small, weights, torch.sin(weights * theta) / torch.where(small, 1.0, sin))
-    q = (w * q.unsqueeze(2)).sum(1)  # w0 q0 + w1 q1
-    return q / q.norm(dim=-1, keepdim=True)
+    w = ops.where(small, weights, ops.sin(weights * theta) / ops.where(small, 1.0, sin))
+    q = (w * q[:, :, None]).sum(1)  # w0 q0 + w1 q1
+    return q / ops.norm(q)[..., None]
 
 
 class TissueModel:
-    """Cut state of ``num_envs`` environments sharing one voxel grid."""
+    """Cut state of ``num_envs`` environments sharing one voxel grid.
+
+    The state is torch tensors on ``device`` (``removed``, the counts, ``stress_m3``); :meth:`step` runs on the
+    array backend ``backend`` (see :mod:`~mani_skill_cataract.tissue.arrays`; default NumPy views of the tensors
+    on the CPU, torch elsewhere), and both give the same cuts.
+    """
 
     def __init__(self, grid: VoxelGrid, blade: BladeGeometry, num_envs: int, device: torch.device | str = "cpu",
-                 tear_threshold_m3: dict | None = None):
+                 tear_threshold_m3: dict | None = None, backend: str | None = None):
         self.grid = grid.to(device)
         self.num_envs = num_envs
         self.device = torch.device(device)
+        self.ops = ops_for(self.device, backend)
         self.samples = {k: v.to(self.device) for k, v in blade_samples(blade, grid.voxel_size_m).items()}
         thresholds = dict(TEAR_THRESHOLD_M3)
         thresholds.update(tear_threshold_m3 or {})
@@ -161,133 +171,143 @@ class TissueModel:
         self.step_torn = torch.zeros_like(self.cut_count)
         self.stress_m3 = torch.zeros(num_envs, NUM_LABELS, dtype=torch.float64, device=self.device)
         self._edge_reach = float(self.samples["edge"].norm(dim=-1).max())
-        lo = grid.origin_m.to(self.device)
-        self._box = (lo, lo + torch.tensor(grid.shape, dtype=torch.float64, device=self.device) * grid.voxel_size_m)
-        # Made once: a step is bound by its count of small torch calls.
-        self._quat = (_QUAT_COEFFICIENTS.to(self.device), _EYE.to(self.device))
-        self._flip = _FLIP_SECOND.to(self.device)
         normal = self.samples["edge_normal"]
         assert not normal[:, 2].any(), "edge normals lie in the blade's plane"  # the step drops their z term
-        self._lead_normal = (normal[:, 0].contiguous(), (-normal[:, 1]).contiguous())
-        self._fractions: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         # A voxel is bit ``env * bits_per_env + id`` of removed.view(-1); the (bit, label) pairs removed are
         # handled as one int64, ``bit << LABEL_BITS | label``.
         self._bits_per_env = 32 * grid.state_words
         masks = [1 << b for b in range(31)] + [-(1 << 31)]  # int32's bits, the sign bit's as two's complement
-        self._bit_masks = torch.tensor(masks, dtype=torch.int32, device=self.device)
         # Blunt samples of all envs, flat (env-major): the first bit and the (env, label 0) slot of their env.
         env = torch.arange(num_envs, device=self.device).repeat_interleave(len(self.samples["blunt"]))
-        self._blunt_bit0 = env * self._bits_per_env
-        self._blunt_slot0 = env * NUM_LABELS
-        self._blunt_volume = self.samples["blunt_volume"].repeat(num_envs)
-        self._step_removed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (bit, fresh) of each removal
+        lo = grid.origin_m.to(self.device)
+        # The step's arrays, made once (a step is bound by its count of small calls), in the step's backend; the
+        # state's are views of the tensors above, so the step updates those in place.
+        tensors = dict(
+            edge=self.samples["edge"], corners=self.samples["corners"], blunt=self.samples["blunt"],
+            lead_x=normal[:, 0].contiguous(), lead_y=(-normal[:, 1]).contiguous(),
+            box_lo=lo, box_hi=lo + torch.tensor(grid.shape, dtype=torch.float64, device=self.device) * grid.voxel_size_m,
+            quat_coef=_QUAT_COEFFICIENTS.to(self.device),
+            eye=torch.eye(3, dtype=torch.float64, device=self.device).expand(2, 3, 3).contiguous(),
+            flip=torch.tensor([[1.0], [-1.0]], dtype=torch.float64, device=self.device),
+            bit_masks=torch.tensor(masks, dtype=torch.int32, device=self.device),
+            blunt_bit0=env * self._bits_per_env, blunt_slot0=env * NUM_LABELS,
+            blunt_volume=self.samples["blunt_volume"].repeat(num_envs), tear_threshold=self.tear_threshold_m3,
+            removed=self.removed.view(-1), cut_count=self.cut_count, torn_count=self.torn_count,
+            step_cut=self.step_cut, step_torn=self.step_torn, stress=self.stress_m3.view(-1),
+        )
+        self._a = {k: self.ops.view(v) for k, v in tensors.items()}
+        grid_arrays = self.grid.arrays(self.ops)
+        self._a.update(key_weights=grid_arrays["key_weights"], run_label=grid_arrays["run_label"])
+        self._fractions: dict[int, tuple] = {}
+        self._step_removed: list = []  # (bit, fresh) of each removal, in the step's backend
 
     # ------------------------------------------------------------------------------------------- state
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
         idx = slice(None) if env_idx is None else env_idx
         for t in (self.removed, self.cut_count, self.torn_count, self.step_cut, self.step_torn, self.stress_m3):
-            t[idx] = 0
+            t[idx] = 0  # in place: the step's arrays are views of these
 
     def is_removed(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         words = self.removed[env, ids >> 5]
         return ((words >> (ids & 31).to(torch.int32)) & 1).bool()
 
-    def _masks(self, bit: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _masks(self, bit):
         """For 1-D bits of removed.view(-1): their words' indices, their one-bit masks, and whether they are clear."""
-        word, mask = bit >> 5, self._bit_masks.index_select(0, bit & 31)
-        return word, mask, (self.removed.view(-1).index_select(0, word) & mask) == 0
+        ops, a = self.ops, self._a
+        word, mask = bit >> 5, ops.take(a["bit_masks"], bit & 31)
+        return word, mask, (ops.take(a["removed"], word) & mask) == 0
 
-    def _remove(self, code: torch.Tensor, counts: torch.Tensor) -> None:
+    def _remove(self, code, counts) -> None:
         """Remove the intact voxels among ``bit << LABEL_BITS | label`` codes, adding them to ``counts``."""
-        if code.numel() == 0:
+        if len(code) == 0:
             return
-        code = torch.unique(code)  # a bit always has one label: the codes sort, and repeat, as the bits
+        ops = self.ops
+        code = ops.unique(code)  # a bit always has one label: the codes sort, and repeat, as the bits
         bit, label = code >> LABEL_BITS, code & (2**LABEL_BITS - 1)
         word, mask, fresh = self._masks(bit)
         self._step_removed.append((bit, fresh))
         # The fresh bits are distinct and not yet set, so adding them is OR-ing them in (int32 wraps the sign
         # bit); the others add 0.
-        self.removed.view(-1).index_add_(0, word, mask * fresh)
-        counts.view(-1).index_add_(0, bit // self._bits_per_env * NUM_LABELS + label, fresh.to(torch.int64))
+        ops.index_add(self._a["removed"], word, mask * fresh)
+        ops.index_add(counts.reshape(-1), bit // self._bits_per_env * NUM_LABELS + label, ops.astype(fresh, ops.int64))
 
     # ------------------------------------------------------------------------------------------- stepping
     @single_threaded_on_cpu
     def step(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
         """Advance the cut state by one control step; poses are (B, 7) world p + wxyz q of the blade tip."""
-        # Few ops: a step is bound by its count of torch calls (and at fine voxels by the sweep's points). The
+        # Few ops: a step is bound by its count of array calls (and at fine voxels by the sweep's points). The
         # arithmetic on each point is that of the plain per-point formulas to the bit, so that batching and
         # skipping repeated voxels do not change which voxels are cut or torn.
-        grid, h = self.grid, self.grid.voxel_size_m
-        pose = torch.stack([pose_before, pose_after], 1).to(torch.float64)  # (B, 2, 7)
-        p, q = pose[..., :3], pose[..., 3:]
-        edge = self.samples["edge"]
-        self.step_cut.zero_()
-        self.step_torn.zero_()
-        self.stress_m3.zero_()
+        ops, a, grid, h = self.ops, self._a, self.grid, self.grid.voxel_size_m
+        pose = ops.astype(ops.cat([ops.view(pose_before)[:, None], ops.view(pose_after)[:, None]], 1), ops.float64)
+        p, q = pose[..., :3], pose[..., 3:]  # (B, 2, 3), (B, 2, 4)
+        for name in ("step_cut", "step_torn", "stress"):
+            a[name][...] = 0
         self._step_removed = []
-        # No edge point moves farther than the tip's shift plus the turn times the edge's reach from the tip.
-        p0 = p[:, :1, None]  # (B, 1, 1, 3), as the substeps' positions below
-        shift = p[:, 1:, None] - p0
+        # No edge point moves farther than the tip's shift plus the turn times the edge's reach from the tip: the
+        # step is a no-op unless the bounds of the edges' triangle (tip, shoulders) at either pose come that near
+        # the grid's box.
+        shift = p[:, 1:, None] - p[:, :1, None]  # (B, 1, 1, 3), as the substeps' positions below
         dot = (q[:, 0] * q[:, 1]).sum(-1)
-        half_turn = torch.acos(dot.abs().clamp(max=1.0))
-        reach = (shift.norm(dim=-1).view(-1) + half_turn * (2 * self._edge_reach)).amax()  # 2 x: exact
-        ends = p[:, :, None] + edge @ quat_to_matrix(q, *self._quat).transpose(-1, -2)  # (B, 2, K, 3)
+        half_turn = ops.arccos(ops.clip(abs(dot), hi=1.0))
+        reach = (ops.norm(shift).reshape(-1) + half_turn * (2 * self._edge_reach)).max()  # 2 x: exact
+        corners = p[:, :, None] + a["corners"] @ quat_to_matrices(q, a["quat_coef"], a["eye"])[:, :, 1]  # (B, 2, 3, 3)
         margin = reach + h
-        near = ((ends >= self._box[0] - margin) & (ends <= self._box[1] + margin)).all(-1).any()
-        reach = torch.where(near, reach, -1.0).item()  # the fast path's one host sync; -1: nowhere near
+        near = ((ops.amax(corners, 2) >= a["box_lo"] - margin) & (ops.amin(corners, 2) <= a["box_hi"] + margin)).all(-1).any()
+        reach = ops.where(near, reach, -1.0).item()  # the fast path's one host sync; -1: nowhere near
         if reach < 0:
             return
         substeps = max(1, int(math.ceil(reach / (h / 2))))
         if substeps not in self._fractions:
             t = torch.linspace(0.0, 1.0, substeps + 1, dtype=torch.float64, device=self.device)
-            self._fractions[substeps] = (t[None, :, None, None], torch.stack([1 - t, t])[None, :, :, None])
+            self._fractions[substeps] = (ops.view(t[None, :, None, None]), ops.view(torch.stack([1 - t, t])[None, :, :, None]))
         t, weights = self._fractions[substeps]
-        rot = quat_to_matrix(slerp(q, dot, half_turn, weights, self._flip), *self._quat)  # (B, S+1, 3, 3)
-        pts = (p0 + t * shift) + edge @ rot.transpose(-1, -2)  # (B, S+1, K, 3)
+        rot = quat_to_matrices(slerp(ops, q, dot, half_turn, weights, a["flip"]), a["quat_coef"], a["eye"])  # (B, S+1, 2, 3, 3)
+        pts = (p[:, :1, None] + t * shift) + a["edge"] @ rot[:, :, 1]  # (B, S+1, K, 3)
         s1, k = pts.shape[1:3]
-        local = (pts[:, 1:] - pts[:, :-1]) @ rot[:, 1:]  # (B, S, K, 3): the motion in the blade's frame
-        lx, ly, lz = local.unbind(-1)
+        local = (pts[:, 1:] - pts[:, :-1]) @ rot[:, 1:, 0]  # (B, S, K, 3): the motion in the blade's frame
+        lx, ly, lz = local[..., 0], local[..., 1], local[..., 2]
         # lead = local . normal > 0 (normal z = 0), exactly: a rounded sum is positive iff the exact one is.
-        cuts = lx * self._lead_normal[0] > ly * self._lead_normal[1]
+        cuts = lx * a["lead_x"] > ly * a["lead_y"]
         # Edge first rather than face first: |lz| <= |(lx, ly)|. That norm (a slow op) is at least the larger
         # of |lx| and |ly|, which decides most points; it is computed only if some are left.
-        lz = lz.abs()
-        edge_first = lz <= torch.maximum(lx.abs(), ly.abs())
+        lz = abs(lz)
+        edge_first = lz <= ops.maximum(abs(lx), abs(ly))
         undecided = cuts & ~edge_first
         if bool(undecided.any()):
-            edge_first |= undecided & (lz <= local[..., :2].norm(dim=-1))
+            edge_first |= undecided & (lz <= ops.norm(local[..., :2]))
         cuts &= edge_first  # where an edge leads
         coords = grid.voxel_coords(pts[:, 1:])
-        sweep = torch.where(cuts, coords @ grid.key_weights, math.nan)  # (B, S, K) keys (unchecked) or NaN
+        sweep = ops.where(cuts, coords @ a["key_weights"], math.nan)  # (B, S, K) keys (unchecked) or NaN
         # An edge point stays in a voxel for a substep or two and neighbouring points share voxels: look up one
         # point of each run of equal keys along the sweep and along the edge (the first of a voxel's stays).
         # Keys of points outside the box alias voxels far from any neighbour's: they are checked after this.
         keep = cuts  # (cuts is not needed after this)
-        keep[:, 1:].logical_and_(sweep[:, 1:] != sweep[:, :-1])
-        keep[:, :, 1:].logical_and_(sweep[:, :, 1:] != sweep[:, :, :-1])
-        sel = keep.view(-1).nonzero().squeeze(1)
+        keep[:, 1:] &= sweep[:, 1:] != sweep[:, :-1]
+        keep[:, :, 1:] &= sweep[:, :, 1:] != sweep[:, :, :-1]
+        sel = ops.flatnonzero(keep)
         n_sel = len(sel)
         # The blunt parts at the new pose are looked up with the sweep (the grid is static; only their removal
         # waits for the cuts').
-        blunt = p[:, 1:] + self.samples["blunt"] @ rot[:, -1].transpose(-1, -2)  # (B, M, 3)
-        ids, run = grid.find(grid.coord_keys(torch.cat(
-            [coords.view(-1, 3).index_select(0, sel), grid.voxel_coords(blunt).view(-1, 3)])))
-        label = grid.run_label.index_select(0, run).to(torch.int64)
+        blunt = p[:, 1:] + a["blunt"] @ rot[:, -1, 1]  # (B, M, 3)
+        ids, run = grid.find(grid.coord_keys(ops.cat(
+            [ops.take(coords.reshape(-1, 3), sel), grid.voxel_coords(blunt).reshape(-1, 3)])))
+        label = ops.astype(ops.take(a["run_label"], run), ops.int64)
         hit = ids[:n_sel] >= 0
         bit = sel // ((s1 - 1) * k) * self._bits_per_env + ids[:n_sel]
-        self._remove(((bit << LABEL_BITS) | label[:n_sel])[hit], self.step_cut)
+        self._remove(((bit << LABEL_BITS) | label[:n_sel])[hit], a["step_cut"])
 
         # Blunt contact: samples in intact tissue.
-        bid, bslot = ids[n_sel:], self._blunt_slot0 + label[n_sel:]
-        bbit = self._blunt_bit0 + bid.clamp(min=0)
+        bid, bslot = ids[n_sel:], a["blunt_slot0"] + label[n_sel:]
+        bbit = a["blunt_bit0"] + ops.clip(bid, lo=0)
         contact = (bid >= 0) & self._masks(bbit)[2]
         if bool(contact.any()):
-            self.stress_m3.view(-1).scatter_add_(0, bslot[contact], self._blunt_volume[contact])
-            threshold = self.tear_threshold_m3.index_select(0, label[n_sel:])
-            over = self.stress_m3.view(-1).index_select(0, bslot) > threshold
-            self._remove(((bbit << LABEL_BITS) | label[n_sel:])[contact & over], self.step_torn)
-        self.cut_count += self.step_cut
-        self.torn_count += self.step_torn
+            ops.index_add(a["stress"], bslot[contact], a["blunt_volume"][contact])
+            threshold = ops.take(a["tear_threshold"], label[n_sel:])
+            over = ops.take(a["stress"], bslot) > threshold
+            self._remove(((bbit << LABEL_BITS) | label[n_sel:])[contact & over], a["step_torn"])
+        a["cut_count"] += a["step_cut"]
+        a["torn_count"] += a["step_torn"]
 
     @single_threaded_on_cpu
     def step_removed(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -295,7 +315,7 @@ class TissueModel:
         if not self._step_removed:
             empty = torch.zeros(0, dtype=torch.int64, device=self.device)
             return empty, empty
-        bit = torch.cat([b[fresh] for b, fresh in self._step_removed])
+        bit = self.ops.tensor(self.ops.cat([b[fresh] for b, fresh in self._step_removed]))
         env = bit // self._bits_per_env
         return env, bit - env * self._bits_per_env
 

@@ -50,6 +50,7 @@ import torch
 from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
 from mani_skill_cataract.tissue.model import TissueModel
 
+OPENINGS = ("external", "internal")
 PERFORATION_GAP_VOXELS = 2  # openings this many voxel columns apart or closer are one
 MIN_PERFORATION_AREA_M2 = (0.1e-3) ** 2  # a hole smaller than 0.1 x 0.1 mm is a voxel speck, not a perforation
 _NAN = float("nan")
@@ -107,18 +108,50 @@ def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> 
     if not ids.numel():
         empty = (torch.zeros(0, dtype=torch.int64, device=dev), torch.zeros(0, 3, dtype=torch.int64, device=dev))
         return {"external": empty, "internal": empty}
-    labels = grid.labels(ids)
-    ijk = grid.indices(ids)
-    centres = grid.index_centers(ijk)
-    up = torch.tensor([0.0, 0.0, grid.voxel_size_m], dtype=torch.float64, device=dev)
     # The openings are the removed corneal voxels at the top (external) and the bottom (internal) of their
-    # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved.
-    cornea = torch.isin(labels, torch.tensor([int(t) for t in CORNEA_LAYERS], dtype=torch.uint8, device=dev))
-    out = {}
-    for name, offset in (("external", up), ("internal", -up)):
-        sel = cornea & (grid.lookup(centres + offset) < 0)
-        out[name] = (env[sel], ijk[sel])
+    # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved. The voxel
+    # above one is stored when it is in the same run or the next run starts right above it in the same column
+    # (runs are sorted by key); likewise below.
+    nx, ny, nz = grid.shape
+    last = len(grid.run_key) - 1
+    run = grid.run_of(ids)
+    offset = ids - grid.run_id0[run]
+    key = grid.run_key[run] + offset
+    k = key % nz
+    next_run, prev_run = (run + 1).clamp(max=last), (run - 1).clamp(min=0)
+    above = (offset < grid.run_length[run] - 1) | ((grid.run_key[next_run] == key + 1) & (run < last) & (k < nz - 1))
+    below = (offset > 0) | ((grid.run_key[prev_run] + grid.run_length[prev_run] == key) & (run > 0) & (k > 0))
+    cornea = torch.isin(grid.run_label[run], torch.tensor([int(t) for t in CORNEA_LAYERS], dtype=torch.uint8, device=dev))
+    col = key // nz
+    ijk = torch.stack([col // ny, col % ny, k], dim=-1)
+    return {name: (env[sel], ijk[sel]) for name, sel in (("external", cornea & ~above), ("internal", cornea & ~below))}
+
+
+def measure_opening(grid, name: str, env: torch.Tensor, ijk: torch.Tensor, num_rows: int) -> dict[str, torch.Tensor]:
+    """One opening's measures of ``num_rows`` environments from its surface voxels (``env``: rows 0..num_rows-1).
+
+    ``name`` is ``"external"`` or ``"internal"``; the centre is float64 here (the tunnel is measured from it),
+    float32 in :func:`measure_openings`; the internal opening's perforations come with it.
+    """
+    h = grid.voxel_size_m
+    centre, width = _opening(grid.index_centers(ijk), env, num_rows, h)
+    out = {f"{name}_center_m": centre, f"{name}_width_m": width.to(torch.float32)}
+    if name == "internal":
+        perforations = torch.zeros(num_rows, dtype=torch.int64)
+        if env.numel():
+            order = torch.argsort(env, stable=True)
+            env_np, ijk_np = env[order].cpu().numpy(), ijk[order].cpu().numpy()
+            bounds = np.searchsorted(env_np, np.arange(num_rows + 1))
+            for b in np.nonzero(np.diff(bounds))[0]:
+                # The posterior surface is a height field over the columns: count components of its columns.
+                perforations[b] = count_openings(np.unique(ijk_np[bounds[b] : bounds[b + 1], :2], axis=0), h)
+        out["internal_perforations"] = perforations.to(env.device)
     return out
+
+
+def tunnel_length(external_center_m: torch.Tensor, internal_center_m: torch.Tensor) -> torch.Tensor:
+    """(B,) float32 distance between the openings' centres (B, 3) float64: the tunnel's length."""
+    return (external_center_m - internal_center_m).norm(dim=-1).to(torch.float32)
 
 
 def measure_openings(grid, surface: dict[str, tuple[torch.Tensor, torch.Tensor]], num_rows: int) -> dict[str, torch.Tensor]:
@@ -126,26 +159,12 @@ def measure_openings(grid, surface: dict[str, tuple[torch.Tensor, torch.Tensor]]
 
     ``surface`` is :func:`surface_voxels`' output with ``env`` holding row indices 0..num_rows-1 (any order).
     """
-    h = grid.voxel_size_m
-    out: dict[str, torch.Tensor] = {}
-    centres = {}
-    for name in ("external", "internal"):
-        env, ijk = surface[name]
-        centre, width = _opening(grid.index_centers(ijk), env, num_rows, h)
-        out[f"{name}_center_m"] = centre.to(torch.float32)
-        out[f"{name}_width_m"] = width.to(torch.float32)
-        centres[name] = centre
-    env_i, ijk_i = surface["internal"]
-    perforations = torch.zeros(num_rows, dtype=torch.int64)
-    if env_i.numel():
-        order = torch.argsort(env_i, stable=True)
-        env_np, ijk_np = env_i[order].cpu().numpy(), ijk_i[order].cpu().numpy()
-        bounds = np.searchsorted(env_np, np.arange(num_rows + 1))
-        for b in np.nonzero(np.diff(bounds))[0]:
-            # The posterior surface is a height field over the columns: count components of its columns.
-            perforations[b] = count_openings(np.unique(ijk_np[bounds[b] : bounds[b + 1], :2], axis=0), h)
-    out["internal_perforations"] = perforations.to(env_i.device)
-    out["tunnel_length_m"] = (centres["external"] - centres["internal"]).norm(dim=-1).to(torch.float32)
+    out = {}
+    for name in OPENINGS:
+        out.update(measure_opening(grid, name, *surface[name], num_rows))
+    out["tunnel_length_m"] = tunnel_length(out["external_center_m"], out["internal_center_m"])
+    for name in OPENINGS:
+        out[f"{name}_center_m"] = out[f"{name}_center_m"].to(torch.float32)
     return out
 
 

@@ -153,15 +153,18 @@ class Keratome(BaseAgent):
     def tcp_pos(self) -> torch.Tensor:
         return self.tcp.pose.p
 
-    def sharp_edge_points_world(self, n_per_edge: int) -> torch.Tensor:
-        """(num_envs, 2 * n_per_edge - 1, 3) world positions of points along the sharp edges (tip first)."""
+    def sharp_edge_points_world(self, n_per_edge: int, tcp_raw_pose: torch.Tensor | None = None) -> torch.Tensor:
+        """(num_envs, 2 * n_per_edge - 1, 3) world positions of points along the sharp edges (tip first).
+
+        ``tcp_raw_pose`` (num_envs, 7): the tip's pose if already read (a read costs more than this whole method).
+        """
         pts = self._sharp_points_local.get(n_per_edge)
         if pts is None:  # once per sampling: no host-to-device copy every step
             pts = torch.as_tensor(self.blade.sharp_edge_points(n_per_edge), dtype=torch.float32, device=self.device)
             self._sharp_points_local[n_per_edge] = pts
-        pose = self.tcp.pose
-        rot = quaternion_to_matrix(pose.q)
-        return pose.p[:, None, :] + pts[None] @ rot.transpose(1, 2)
+        raw = self.tcp.pose.raw_pose if tcp_raw_pose is None else tcp_raw_pose
+        rot = quaternion_to_matrix(raw[:, 3:])
+        return raw[:, None, :3] + pts[None] @ rot.transpose(1, 2)
 
 
 @register_agent()

@@ -1,0 +1,140 @@
+"""The array operations of the tissue model's step, spelled once for two backends: torch and NumPy.
+
+A step of one environment is some 130 small array operations. On the CPU each costs about 7 us as a torch call
+and about 1.5 us in NumPy, so there the model runs on NumPy views of its torch tensors (``Tensor.numpy()``
+shares the memory: the state stays in torch tensors, which the env, the state dict and the wound code read). On
+CUDA the same code runs on torch, batched over thousands of environments. Only the operations whose names or
+signatures differ between the two are here; operators (``+``, ``@``, ``&``, ``<<``, indexing) are shared.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+BACKENDS = ("numpy", "torch")
+
+
+class TorchOps:
+    """Torch on the tensors' own device."""
+
+    name = "torch"
+    float64, int64 = torch.float64, torch.int64
+    cat, where, floor, sin, arccos, maximum, unique = (
+        torch.cat, torch.where, torch.floor, torch.sin, torch.acos, torch.maximum, torch.unique)
+
+    @staticmethod
+    def view(t: torch.Tensor) -> torch.Tensor:
+        """This backend's array of a torch tensor (the tensor itself)."""
+        return t
+
+    @staticmethod
+    def tensor(a: torch.Tensor) -> torch.Tensor:
+        """A torch tensor of this backend's array (the array itself)."""
+        return a
+
+    @staticmethod
+    def astype(a: torch.Tensor, dtype) -> torch.Tensor:
+        return a.to(dtype)
+
+    @staticmethod
+    def norm(a: torch.Tensor) -> torch.Tensor:
+        """Euclidean norm over the last axis."""
+        return torch.linalg.vector_norm(a, dim=-1)
+
+    @staticmethod
+    def amin(a: torch.Tensor, axis: int) -> torch.Tensor:
+        return a.amin(axis)
+
+    @staticmethod
+    def amax(a: torch.Tensor, axis: int) -> torch.Tensor:
+        return a.amax(axis)
+
+    @staticmethod
+    def full(n: int, value, like: torch.Tensor) -> torch.Tensor:
+        """(n,) of ``value``, with the dtype and device of ``like``."""
+        return torch.full((n,), value, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def clip(a: torch.Tensor, lo=None, hi=None) -> torch.Tensor:
+        return a.clamp(lo, hi)
+
+    @staticmethod
+    def take(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Rows ``idx`` of ``a`` (1-D int64 indices)."""
+        return a.index_select(0, idx)
+
+    @staticmethod
+    def flatnonzero(a: torch.Tensor) -> torch.Tensor:
+        return a.reshape(-1).nonzero().squeeze(1)
+
+    @staticmethod
+    def index_add(flat: torch.Tensor, idx: torch.Tensor, values: torch.Tensor) -> None:
+        """``flat[idx] += values`` in place, repeated indices accumulating."""
+        flat.index_add_(0, idx, values)
+
+
+class NumpyOps:
+    """NumPy on views of CPU tensors."""
+
+    name = "numpy"
+    float64, int64 = np.float64, np.int64
+    cat, where, floor, sin, arccos, maximum = (np.concatenate, np.where, np.floor, np.sin, np.arccos, np.maximum)
+
+    @staticmethod
+    def unique(a: np.ndarray) -> np.ndarray:
+        """Sorted distinct values (np.unique's hashing costs more than a sort on the few hundred values here)."""
+        a = np.sort(a)
+        return a[np.concatenate(([True], a[1:] != a[:-1]))]
+
+    @staticmethod
+    def view(t: torch.Tensor) -> np.ndarray:
+        return t.numpy()
+
+    @staticmethod
+    def tensor(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(a)
+
+    @staticmethod
+    def astype(a: np.ndarray, dtype) -> np.ndarray:
+        return a.astype(dtype, copy=False)
+
+    @staticmethod
+    def norm(a: np.ndarray) -> np.ndarray:
+        return np.sqrt((a * a).sum(-1))
+
+    @staticmethod
+    def amin(a: np.ndarray, axis: int) -> np.ndarray:
+        return a.min(axis)
+
+    @staticmethod
+    def amax(a: np.ndarray, axis: int) -> np.ndarray:
+        return a.max(axis)
+
+    @staticmethod
+    def full(n: int, value, like: np.ndarray) -> np.ndarray:
+        return np.full(n, value, like.dtype)
+
+    @staticmethod
+    def clip(a: np.ndarray, lo=None, hi=None) -> np.ndarray:
+        # np.minimum / np.maximum: np.clip costs several times more on small arrays
+        if lo is not None:
+            a = np.maximum(a, lo)
+        return a if hi is None else np.minimum(a, hi)
+
+    @staticmethod
+    def take(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        return a[idx]
+
+    flatnonzero = staticmethod(np.flatnonzero)
+    index_add = staticmethod(np.add.at)
+
+
+def ops_for(device: torch.device, backend: str | None = None):
+    """The backend for tensors on ``device``: NumPy on the CPU, torch elsewhere, unless ``backend`` names one."""
+    if backend is None:
+        backend = "numpy" if device.type == "cpu" else "torch"
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r} is not accepted; use one of {BACKENDS} or None (NumPy on the CPU, torch elsewhere)")
+    if backend == "numpy" and device.type != "cpu":
+        raise ValueError(f"backend='numpy' needs tensors on the CPU, not on {device}; use backend='torch' or None")
+    return NumpyOps if backend == "numpy" else TorchOps
