@@ -15,7 +15,10 @@ For each voxel size it reports:
   steps (through the cornea), then back out as many steps. Only env.step calls are timed;
 - the same for an approach: the tool ``--approach-mm`` further back along the blade's line, moving towards the
   eye without reaching the grid's box (the model's fast path, which looks nothing up; the script checks);
-- the model's own time per step (``TissueModel.step``, timed by wrapping the env's model's method), in ms.
+- the model's own time per step (``TissueModel.step``, timed by wrapping the env's model's method), in ms, and
+  as a share of the model-off step ("model share": 0.10 = the model's step adds 10 %). The env-step ratio also
+  includes what the task computes from the model (wound measures, technique rules, info), which
+  benchmarks/env_step.py measures as part of the complete task.
 
 Shared machines are noisy, so the environments are stepped in turns, round after round (the order rotates),
 and each ratio is the median over rounds of the per-round ratio of mean step times (model on / model off,
@@ -43,7 +46,7 @@ from mani_skill_cataract.tissue.store import grid_for_eye
 ENV_ID = "CataractIncision-v1"
 TILT = 0.44  # rad: the blade's plane about 25 deg from the iris plane
 INTO = np.array([-math.cos(TILT), 0.0, -math.sin(TILT), 0.0, 0.0, 0.0], dtype=np.float32)  # along the blade
-GOAL_RATIO_DEFAULT = 1.10  # at 0.05 mm: step time with the model / without
+GOAL_SHARE_DEFAULT = 0.10  # at 0.05 mm: the model's step time / the step time without it
 GOAL_MS_FINEST = 2.0  # at 0.01 mm: ms per model step, one env
 
 
@@ -197,24 +200,26 @@ def main() -> None:
 
     print("\nenv.step, model off vs on (medians over rounds; time ratio = step time on / off)")
     print(f"  {'':7s} {'---------------- incision ----------------':>52s} {'-------------- approach (fast path) -----------':>48s}")
-    print(f"  {'voxel':>7s} {'steps/s':>8s} {'time ratio':>11s} {'model ms':>9s} {'max ms':>7s} {'cut':>9s} {'torn':>5s} "
+    print(f"  {'voxel':>7s} {'steps/s':>8s} {'time ratio':>11s} {'model ms':>9s} {'share':>6s} {'max ms':>7s} {'cut':>9s} {'torn':>5s} "
           f"{'steps/s':>9s} {'time ratio':>11s} {'model ms':>9s} {'lookups':>8s}")
-    print(f"  {'off':>7s} {1 / med(off, 'cut_s'):8.1f} {'':>11s} {'':>9s} {'':>7s} {'':>9s} {'':>5s} {1 / med(off, 'approach_s'):9.1f}")
+    print(f"  {'off':>7s} {1 / med(off, 'cut_s'):8.1f} {'':>11s} {'':>9s} {'':>6s} {'':>7s} {'':>9s} {'':>5s} {1 / med(off, 'approach_s'):9.1f}")
     summary = {}
     for mm in args.sizes_mm:
         rows = results[mm]
-        summary[mm] = dict(ratio=ratio(rows, "cut_s"), model_ms=med(rows, "cut_model_s", 1e3))
-        print(f"  {mm:5g}mm {1 / med(rows, 'cut_s'):8.1f} {summary[mm]['ratio']:11.3f} {summary[mm]['model_ms']:9.3f} "
+        share = statistics.median(row["cut_model_s"] / o["cut_s"] for row, o in zip(rows, off))
+        summary[mm] = dict(ratio=ratio(rows, "cut_s"), model_ms=med(rows, "cut_model_s", 1e3), share=share)
+        print(f"  {mm:5g}mm {1 / med(rows, 'cut_s'):8.1f} {summary[mm]['ratio']:11.3f} {summary[mm]['model_ms']:9.3f} {share:6.3f} "
               f"{med(rows, 'cut_model_max_s', 1e3):7.2f} {rows[-1]['cut_voxels']:9d} {rows[-1]['torn_voxels']:5d} "
               f"{1 / med(rows, 'approach_s'):9.1f} {ratio(rows, 'approach_s'):11.3f} {med(rows, 'approach_model_s', 1e3):9.4f} "
               f"{max(row['approach_lookups'] for row in rows):8d}")
-    print("  (cut/torn: voxels removed over one incision; max ms: median over rounds of the slowest model step;")
+    print("  (share: model ms / the model-off step; time ratio: the env step, task measures included, on / off;")
+    print("   cut/torn: voxels removed over one incision; max ms: median over rounds of the slowest model step;")
     print("   lookups: grid lookups during the approach, 0 = the fast path every step)")
 
     print("\ngoals")
     for mm, label, met, value in (
-        (0.05, f"at 0.05 mm the model adds <= {GOAL_RATIO_DEFAULT - 1:.0%} to a state-obs step",
-         lambda s: s["ratio"] <= GOAL_RATIO_DEFAULT, lambda s: f"adds {s['ratio'] - 1:+.1%}"),
+        (0.05, f"at 0.05 mm the model adds <= {GOAL_SHARE_DEFAULT:.0%} to a state-obs step",
+         lambda s: s["share"] <= GOAL_SHARE_DEFAULT, lambda s: f"adds {s['share']:+.1%}; with the task's measures the step takes x{s['ratio']:.2f}"),
         (0.01, f"at 0.01 mm a model step costs <= {GOAL_MS_FINEST:g} ms (1 env)",
          lambda s: s["model_ms"] <= GOAL_MS_FINEST, lambda s: f"{s['model_ms']:.2f} ms"),
     ):

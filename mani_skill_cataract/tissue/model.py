@@ -26,6 +26,7 @@ import torch
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy.tissue import Tissue
+from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 from mani_skill_cataract.tissue.arrays import ops_for
 from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
 
@@ -99,38 +100,6 @@ def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.
     )
 
 
-def _quat_matrix_coefficients() -> torch.Tensor:
-    """(16, 18): the entries of a rotation matrix and of its transpose, minus the identity's, as combinations of
-    the products q_a q_b (wxyz), flat."""
-    c = torch.zeros(4, 4, 2, 3, 3, dtype=torch.float64)
-    w, x, y, z = range(4)
-    for (i, j), terms in {
-        (0, 0): [(-2, y, y), (-2, z, z)], (0, 1): [(2, x, y), (-2, w, z)], (0, 2): [(2, x, z), (2, w, y)],
-        (1, 0): [(2, x, y), (2, w, z)], (1, 1): [(-2, x, x), (-2, z, z)], (1, 2): [(2, y, z), (-2, w, x)],
-        (2, 0): [(2, x, z), (-2, w, y)], (2, 1): [(2, y, z), (2, w, x)], (2, 2): [(-2, x, x), (-2, y, y)],
-    }.items():
-        for coef, a, b in terms:
-            c[a, b, 0, i, j] = coef
-            c[a, b, 1, j, i] = coef
-    return c.reshape(16, 18)
-
-
-_QUAT_COEFFICIENTS = _quat_matrix_coefficients()
-
-
-def quat_to_matrices(q, coef, eye):
-    """(..., 4) wxyz unit quaternions -> (..., 2, 3, 3): the rotation matrices and their transposes, given
-    :func:`_quat_matrix_coefficients` and two identities (2, 3, 3) as arrays of q's backend.
-
-    One product with constant coefficients instead of some thirty small ops, equal to the usual
-    ``1 - 2 (y y + z z)``, ``2 (x y - w z)``, ... to the bit: each entry sums two products scaled by 2 (exact),
-    and zeros. The transposes come made, rather than as transposed views, which slow every product with them.
-    """
-    lead = tuple(q.shape[:-1])
-    products = (q[..., :, None] * q[..., None, :]).reshape(lead + (16,))
-    return (products @ coef).reshape(lead + (2, 3, 3)) + eye
-
-
 def slerp(ops, q, dot, theta, weights, flip):
     """Spherical interpolation of the (B, 2, 4) quaternion pairs ``q`` -> (B, S, 4), given their (B,) dot
     products, their (B,) half-angles ``acos(|dot|)``, the fractions of each, ``stack([1 - t, t])`` as
@@ -180,14 +149,14 @@ class TissueModel:
         # Blunt samples of all envs, flat (env-major): the first bit and the (env, label 0) slot of their env.
         env = torch.arange(num_envs, device=self.device).repeat_interleave(len(self.samples["blunt"]))
         lo = grid.origin_m.to(self.device)
+        quat_coef, eye = quat_matrix_constants(self.device)
         # The step's arrays, made once (a step is bound by its count of small calls), in the step's backend; the
         # state's are views of the tensors above, so the step updates those in place.
         tensors = dict(
             edge=self.samples["edge"], corners=self.samples["corners"], blunt=self.samples["blunt"],
             lead_x=normal[:, 0].contiguous(), lead_y=(-normal[:, 1]).contiguous(),
             box_lo=lo, box_hi=lo + torch.tensor(grid.shape, dtype=torch.float64, device=self.device) * grid.voxel_size_m,
-            quat_coef=_QUAT_COEFFICIENTS.to(self.device),
-            eye=torch.eye(3, dtype=torch.float64, device=self.device).expand(2, 3, 3).contiguous(),
+            quat_coef=quat_coef, eye=eye,
             flip=torch.tensor([[1.0], [-1.0]], dtype=torch.float64, device=self.device),
             bit_masks=torch.tensor(masks, dtype=torch.int32, device=self.device),
             blunt_bit0=env * self._bits_per_env, blunt_slot0=env * NUM_LABELS,

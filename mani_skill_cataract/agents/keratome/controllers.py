@@ -37,14 +37,11 @@ from mani_skill.agents.controllers.pd_ee_pose import (
     PDEEPoseControllerConfig,
 )
 from mani_skill.utils import gym_utils
-from mani_skill.utils.geometry.rotation_conversions import (
-    axis_angle_to_matrix,
-    matrix_to_axis_angle,
-    matrix_to_quaternion,
-    quaternion_to_matrix,
-)
+from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle, matrix_to_quaternion
 from mani_skill.utils.structs import Pose
 from mani_skill.utils.structs.types import Array
+
+from mani_skill_cataract.rotations import quat_to_matrices, rotation_vector_to_quaternion
 
 _TWO_PI = 2 * math.pi
 
@@ -150,16 +147,22 @@ class _FloatingChainIK:
         action = self._preprocess_action(action)
         self._step = 0
         self._start_qpos = self.qpos
-        prev = self._target_pose if self.config.use_target else self.ee_pose_at_base
+        # float64 for the geometry: an identity command gives back the joints to ~1e-12.
+        q0 = self._start_qpos.to(torch.float64)
+        if self.config.use_target:
+            pos, rot = self._target_pose.p.to(torch.float64), quat_to_matrices(self._target_pose.q.to(torch.float64))[:, 0]
+        else:
+            # The measured tip pose is the chain's forward kinematics of its joints: no link pose read (the
+            # ManiSkill Pose arithmetic of one costs more than all of this step).
+            pos, rot = tool_pose_from_joints(q0)
         dpos, drot = (t.to(torch.float64) for t in self._split_delta(action))
-        # float64 for the geometry: an identity command must give back the measured joints to ~1e-9.
-        rot = axis_angle_to_matrix(drot) @ quaternion_to_matrix(prev.q.to(torch.float64))
-        pos = prev.p.to(torch.float64) + dpos
-        q = joints_from_tool_pose(pos, rot, self._start_qpos.to(torch.float64), self._q_lower, self._q_upper)
+        rot = quat_to_matrices(rotation_vector_to_quaternion(drot))[:, 0] @ rot
+        q = joints_from_tool_pose(pos + dpos, rot, q0, self._q_lower, self._q_upper)
         self._target_qpos = q.to(self._start_qpos.dtype)
-        # Remember what the clipped joints reach, so use_target control cannot wind up outside the workspace.
-        p_t, r_t = tool_pose_from_joints(q)
-        self._target_pose = Pose.create_from_pq(p_t.float(), matrix_to_quaternion(r_t).float())
+        if self.config.use_target:
+            # Remember what the clipped joints reach, so use_target control cannot wind up outside the workspace.
+            p_t, r_t = tool_pose_from_joints(q)
+            self._target_pose = Pose.create_from_pq(p_t.float(), matrix_to_quaternion(r_t).float())
         if self.config.interpolate:
             self._step_size = (self._target_qpos - self._start_qpos) / self._sim_steps
         else:

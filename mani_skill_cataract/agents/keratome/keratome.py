@@ -30,7 +30,6 @@ import torch
 from mani_skill.agents.base_agent import BaseAgent, Keyframe
 from mani_skill.agents.controllers import PDJointPosControllerConfig
 from mani_skill.agents.registration import register_agent
-from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 from mani_skill.utils.structs import Pose
 
 from mani_skill_cataract.agents.keratome.assets import (
@@ -51,6 +50,7 @@ from mani_skill_cataract.agents.keratome.controllers import (
 )
 from mani_skill_cataract.anatomy import EyeParams, build_geometry
 from mani_skill_cataract.paths import KERATOME_ASSET_DIR
+from mani_skill_cataract.rotations import quat_to_matrices
 
 CONTROL_MODES: tuple[str, ...] = ("pd_ee_delta_pose", "pd_ee_delta_pos", "affine", "pd_joint_delta_pos", "pd_joint_pos")
 """The keratome's control modes; the first is ManiSkill's default."""
@@ -163,8 +163,7 @@ class Keratome(BaseAgent):
             pts = torch.as_tensor(self.blade.sharp_edge_points(n_per_edge), dtype=torch.float32, device=self.device)
             self._sharp_points_local[n_per_edge] = pts
         raw = self.tcp.pose.raw_pose if tcp_raw_pose is None else tcp_raw_pose
-        rot = quaternion_to_matrix(raw[:, 3:])
-        return raw[:, None, :3] + pts[None] @ rot.transpose(1, 2)
+        return raw[:, None, :3] + pts[None] @ quat_to_matrices(raw[:, 3:])[:, 1]  # p + R x, row-wise
 
 
 @register_agent()
