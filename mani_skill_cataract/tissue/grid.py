@@ -81,7 +81,7 @@ class VoxelGrid:
     runs cost ~0.1 us a point, most of a model step. Points outside their column's span (air above the eye, most
     of the blade's blunt samples) skip the search. The index is derived from the runs, not stored.
 
-    The queries (:meth:`voxel_coords`, :meth:`coord_keys`, :meth:`find`) take torch tensors or NumPy arrays (the
+    The queries (:meth:`keys`, :meth:`find`) take torch tensors or NumPy arrays (the
     model's step on the CPU, see :mod:`~mani_skill_cataract.tissue.arrays`) and answer in the same kind.
     """
 
@@ -162,23 +162,23 @@ class VoxelGrid:
         key = self.keys(points_m)
         return self.find(key.reshape(-1))[0].view(key.shape)
 
-    def keys(self, points_m: torch.Tensor) -> torch.Tensor:
-        """Voxel keys ``c * nz + k`` (int64; -1 outside the grid's box) of world points (..., 3)."""
-        return self.coord_keys(self.voxel_coords(points_m.to(torch.float64)))
+    def keys(self, points_m, axis: int = -1):
+        """Voxel keys ``c * nz + k`` (int64; -1 outside the grid's box) of world points whose coordinates lie
+        along ``axis``: -1 for points (..., 3); -2 for (..., 3, N), the layout in which NumPy's arithmetic runs
+        along N rather than in loops of 3 (several times faster on large sweeps).
 
-    def voxel_coords(self, points_m: torch.Tensor) -> torch.Tensor:
-        """Voxel indices (i, j, k) of float64 world points (..., 3), as whole numbers (in the box or not)."""
-        ops, a = self._backend(points_m)
-        return ops.floor((points_m - a["origin_m"]) / self.voxel_size_m)
-
-    def coord_keys(self, coords: torch.Tensor) -> torch.Tensor:
-        """Voxel keys (int64; -1 outside the grid's box) of :meth:`voxel_coords` (..., 3).
-
-        Inside the box ``coords @ key_weights`` is the key (whole numbers well below 2^53: exact).
+        Inside the box ``coords . key_weights`` is the key (whole numbers well below 2^53: exact).
         """
-        ops, a = self._backend(coords)
-        inside = ((coords >= 0) & (coords < a["_shape_f"])).all(-1)
-        return ops.astype(ops.where(inside, coords @ a["key_weights"], -1.0), ops.int64)
+        if axis not in (-1, -2):
+            raise ValueError(f"axis={axis!r} is not accepted; use -1 (points (..., 3)) or -2 (points (..., 3, N))")
+        ops, a = self._backend(points_m)
+        if isinstance(points_m, torch.Tensor):
+            points_m = points_m.to(torch.float64)
+        along = (3,) if axis == -1 else (3, 1)
+        coords = ops.floor((points_m - a["origin_m"].reshape(along)) / self.voxel_size_m)
+        inside = ((coords >= 0) & (coords < a["_shape_f"].reshape(along))).all(axis)
+        flat = coords @ a["key_weights"] if axis == -1 else a["key_weights"] @ coords
+        return ops.astype(ops.where(inside, flat, -1.0), ops.int64)
 
     def find(self, key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Voxel ids (int64, -1 where no stored voxel) and runs (int32) of voxel keys (1-D, from :meth:`keys`).

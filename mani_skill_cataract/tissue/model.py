@@ -153,7 +153,8 @@ class TissueModel:
         # The step's arrays, made once (a step is bound by its count of small calls), in the step's backend; the
         # state's are views of the tensors above, so the step updates those in place.
         tensors = dict(
-            edge=self.samples["edge"], corners=self.samples["corners"], blunt=self.samples["blunt"],
+            edge_t=self.samples["edge"].T.contiguous(), corners=self.samples["corners"],
+            blunt_t=self.samples["blunt"].T.contiguous(),
             lead_x=normal[:, 0].contiguous(), lead_y=(-normal[:, 1]).contiguous(),
             box_lo=lo, box_hi=lo + torch.tensor(grid.shape, dtype=torch.float64, device=self.device) * grid.voxel_size_m,
             quat_coef=quat_coef, eye=eye,
@@ -216,10 +217,10 @@ class TissueModel:
         # No edge point moves farther than the tip's shift plus the turn times the edge's reach from the tip: the
         # step is a no-op unless the bounds of the edges' triangle (tip, shoulders) at either pose come that near
         # the grid's box.
-        shift = p[:, 1:, None] - p[:, :1, None]  # (B, 1, 1, 3), as the substeps' positions below
+        shift = (p[:, 1] - p[:, 0])[:, None, :, None]  # (B, 1, 3, 1), as the substeps' positions below
         dot = (q[:, 0] * q[:, 1]).sum(-1)
         half_turn = ops.arccos(ops.clip(abs(dot), hi=1.0))
-        reach = (ops.norm(shift).reshape(-1) + half_turn * (2 * self._edge_reach)).max()  # 2 x: exact
+        reach = (ops.norm(p[:, 1] - p[:, 0]) + half_turn * (2 * self._edge_reach)).max()  # 2 x: exact
         corners = p[:, :, None] + a["corners"] @ quat_to_matrices(q, a["quat_coef"], a["eye"])[:, :, 1]  # (B, 2, 3, 3)
         margin = reach + h
         near = ((ops.amax(corners, 2) >= a["box_lo"] - margin) & (ops.amin(corners, 2) <= a["box_hi"] + margin)).all(-1).any()
@@ -232,25 +233,25 @@ class TissueModel:
             self._fractions[substeps] = (ops.view(t[None, :, None, None]), ops.view(torch.stack([1 - t, t])[None, :, :, None]))
         t, weights = self._fractions[substeps]
         rot = quat_to_matrices(slerp(ops, q, dot, half_turn, weights, a["flip"]), a["quat_coef"], a["eye"])  # (B, S+1, 2, 3, 3)
-        pts = (p[:, :1, None] + t * shift) + a["edge"] @ rot[:, :, 1]  # (B, S+1, K, 3)
-        s1, k = pts.shape[1:3]
-        local = (pts[:, 1:] - pts[:, :-1]) @ rot[:, 1:, 0]  # (B, S, K, 3): the motion in the blade's frame
-        lx, ly, lz = local[..., 0], local[..., 1], local[..., 2]
+        # Points as columns (..., 3, K): the arithmetic runs along the edge, not in loops of 3.
+        pts = (p[:, :1, :, None] + t * shift) + rot[:, :, 0] @ a["edge_t"]  # (B, S+1, 3, K)
+        s1, k = pts.shape[1], pts.shape[3]
+        local = rot[:, 1:, 1] @ (pts[:, 1:] - pts[:, :-1])  # (B, S, 3, K): the motion in the blade's frame
+        lx, ly, lz = local[:, :, 0], local[:, :, 1], local[:, :, 2]
         # lead = local . normal > 0 (normal z = 0), exactly: a rounded sum is positive iff the exact one is.
         cuts = lx * a["lead_x"] > ly * a["lead_y"]
-        # Edge first rather than face first: |lz| <= |(lx, ly)|. That norm (a slow op) is at least the larger
-        # of |lx| and |ly|, which decides most points; it is computed only if some are left.
+        # Edge first rather than face first: |lz| <= |(lx, ly)|. That norm is at least the larger of |lx| and
+        # |ly|, which decides most points; the squares decide the rest, computed only if some are left.
         lz = abs(lz)
         edge_first = lz <= ops.maximum(abs(lx), abs(ly))
         undecided = cuts & ~edge_first
         if bool(undecided.any()):
-            edge_first |= undecided & (lz <= ops.norm(local[..., :2]))
+            edge_first |= undecided & (lz * lz <= lx * lx + ly * ly)
         cuts &= edge_first  # where an edge leads
-        coords = grid.voxel_coords(pts[:, 1:])
-        sweep = ops.where(cuts, coords @ a["key_weights"], math.nan)  # (B, S, K) keys (unchecked) or NaN
+        keys = grid.keys(pts[:, 1:], axis=-2)  # (B, S, K); -1 outside the grid's box
+        sweep = ops.where(cuts, keys, -2)  # -2: no cut, equal to no key
         # An edge point stays in a voxel for a substep or two and neighbouring points share voxels: look up one
         # point of each run of equal keys along the sweep and along the edge (the first of a voxel's stays).
-        # Keys of points outside the box alias voxels far from any neighbour's: they are checked after this.
         keep = cuts  # (cuts is not needed after this)
         keep[:, 1:] &= sweep[:, 1:] != sweep[:, :-1]
         keep[:, :, 1:] &= sweep[:, :, 1:] != sweep[:, :, :-1]
@@ -258,9 +259,8 @@ class TissueModel:
         n_sel = len(sel)
         # The blunt parts at the new pose are looked up with the sweep (the grid is static; only their removal
         # waits for the cuts').
-        blunt = p[:, 1:] + a["blunt"] @ rot[:, -1, 1]  # (B, M, 3)
-        ids, run = grid.find(grid.coord_keys(ops.cat(
-            [ops.take(coords.reshape(-1, 3), sel), grid.voxel_coords(blunt).reshape(-1, 3)])))
+        blunt = p[:, 1, :, None] + rot[:, -1, 0] @ a["blunt_t"]  # (B, 3, M)
+        ids, run = grid.find(ops.cat([ops.take(keys.reshape(-1), sel), grid.keys(blunt, axis=-2).reshape(-1)]))
         label = ops.astype(ops.take(a["run_label"], run), ops.int64)
         hit = ids[:n_sel] >= 0
         bit = sel // ((s1 - 1) * k) * self._bits_per_env + ids[:n_sel]
