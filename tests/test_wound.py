@@ -182,6 +182,8 @@ def test_specks_beside_an_opening_are_not_perforations():
     h = 0.05e-3
     square = np.argwhere(np.ones((6, 6), dtype=bool)) + 10  # a 0.3 x 0.3 mm opening
     assert count_openings(square, h) == 1
+    assert count_openings(np.vstack([square, square[::-1]]), h) == 1  # repeated columns count once
+    assert count_openings(np.vstack([square, [[40, 40]] * 10]), h) == 1  # a repeated speck is still a speck
     assert count_openings(np.vstack([square, [[10, 18]]]), h) == 1  # a clipped voxel two columns away: no hole
     assert count_openings(np.vstack([square, square + [0, 9]]), h) == 2  # three columns apart: two holes
     assert count_openings(np.vstack([square, [[40, 40]]]), h) == 1  # a lone speck far away is no hole either

@@ -77,7 +77,8 @@ def _opening(centres: torch.Tensor, env: torch.Tensor, num_envs: int, h: float):
 
 
 def count_openings(columns: np.ndarray, voxel_size_m: float) -> int:
-    """Separate openings among the posterior-surface columns ``columns`` (N, 2) (voxel indices i, j).
+    """Separate openings among the posterior-surface columns ``columns`` (N, 2) (voxel indices i, j; repeats
+    count once).
 
     Openings at most ``PERFORATION_GAP_VOXELS`` columns apart count as one, and specks smaller than
     ``MIN_PERFORATION_AREA_M2`` as none: at a coarse voxel size the blade's plane clips single voxels of the posterior
@@ -144,7 +145,7 @@ def measure_opening(grid, name: str, env: torch.Tensor, ijk: torch.Tensor, num_r
             bounds = np.searchsorted(env_np, np.arange(num_rows + 1))
             for b in np.nonzero(np.diff(bounds))[0]:
                 # The posterior surface is a height field over the columns: count components of its columns.
-                perforations[b] = count_openings(np.unique(ijk_np[bounds[b] : bounds[b + 1], :2], axis=0), h)
+                perforations[b] = count_openings(ijk_np[bounds[b] : bounds[b + 1], :2], h)
         out["internal_perforations"] = perforations.to(env.device)
     return out
 
