@@ -506,10 +506,12 @@ class CataractIncisionEnv(BaseEnv):
     def evaluate(self) -> dict:
         if self.tissue is None:
             return dict()
-        t, dev = self.tissue, self.device
-        removed = t.cut_count + t.torn_count
-        wrong = removed.index_select(1, self._wrong_labels).sum(1) > 0
-        flags = self._flags.clone()  # info must not change when the env steps on
+        t = self.tissue
+        # Few calls (a step on one CPU env is bound by their count). Values the env updates in place are copied,
+        # so that an info kept (say, an episode's final one) does not change when the env steps on; the wound's
+        # entries are rebuilt, not updated, when the wound changes, and the stage never changes.
+        wrong = (t.cut_count + t.torn_count).index_select(1, self._wrong_labels).any(1)
+        flags = self._flags.clone()
         if self.stage == "low_poly":
             complete = self._opened.clone()
         else:
@@ -517,19 +519,15 @@ class CataractIncisionEnv(BaseEnv):
         success = complete & ~wrong & ~flags.any(1)
         fail = wrong | (flags & self._terminal_flags).any(1)
         info = dict(
-            success=success, fail=fail,
-            stage=torch.full((self.num_envs,), STAGES.index(self.stage), dtype=torch.int64, device=dev),
+            success=success, fail=fail, stage=self._stage_index,
             target_sector=self._target.clone(), in_target_sector=self._wound_info["sector"] == self._target,
             incision_opened=self._opened.clone(), **self._wound_info,
-            chamber_depth_mm=(self._chamber_depth * 1e3).to(torch.float32),
-            blade_angle_deg=torch.rad2deg(self._blade_angle()).to(torch.float32),
+            chamber_depth_mm=self._chamber_depth * 1e3, blade_angle_deg=torch.rad2deg(self._blade_angle()),
         )
-        for i, name in enumerate(TECHNIQUE_FLAGS):
-            info[f"technique_{name}"] = flags[:, i]
-        info.update(
-            tissue_cut=t.cut_count.clone(), tissue_torn=t.torn_count.clone(), tissue_cut_step=t.step_cut.clone(),
-            tissue_torn_step=t.step_torn.clone(), tissue_stress_m3=t.stress_m3.to(torch.float32),
-        )
+        info.update(zip(self._flag_keys, flags.unbind(1)))
+        counts = torch.cat([t.cut_count, t.torn_count, t.step_cut, t.step_torn], 1).split(t.cut_count.shape[1], 1)
+        info.update(zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), counts))
+        info["tissue_stress_m3"] = t.stress_m3.to(torch.float32)
         return info
 
     # ---------------------------------------------------------------------------------------------- reward
@@ -545,13 +543,13 @@ class CataractIncisionEnv(BaseEnv):
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         p, t = self.reward_params, self.tissue
-        correct = (t.step_cut.index_select(1, self._cornea_labels).sum(1) > 0) & ~self._opened
+        correct = t.step_cut.index_select(1, self._cornea_labels).any(1) & ~self._opened
         centre = self.eye.cornea_center_m
         delta_d_mm = 1e3 * ((self._tcp_before[:, :3] - centre).norm(dim=1) - (self._tool_state()[0][:, :3] - centre).norm(dim=1))
         shaping = -p["reward_time_penalty"] + p["reward_distance_per_mm"] * delta_d_mm
-        reward = torch.where(correct, torch.full_like(shaping, p["reward_correct"]), shaping)
-        reward = torch.where(info["fail"], torch.full_like(reward, p["reward_fail"]), reward)
-        reward = torch.where(info["success"], torch.full_like(reward, p["reward_success"]), reward)
+        reward = torch.where(correct, p["reward_correct"], shaping)
+        reward = torch.where(info["fail"], p["reward_fail"], reward)
+        reward = torch.where(info["success"], p["reward_success"], reward)
         if self.stage == "high_poly":
             reward = reward - p["reward_technique_penalty"] * self._new_flags.sum(1)
         return reward
@@ -571,6 +569,8 @@ class CataractIncisionEnv(BaseEnv):
         self._wrong_labels = torch.tensor([int(x) for x in WRONG_TISSUES[self.stage]], device=dev)
         self._cornea_labels = torch.tensor([int(x) for x in CORNEA_LAYERS], device=dev)
         self._terminal_flags = self.technique_rules.terminal_mask.to(dev)
+        self._stage_index = torch.full((B,), STAGES.index(self.stage), dtype=torch.int64, device=dev)
+        self._flag_keys = [f"technique_{name}" for name in TECHNIQUE_FLAGS]
         # The openings' voxels (removed corneal surface voxels), collected as steps remove them: measuring the
         # wound then never revisits the whole cut.
         none = torch.zeros(0, dtype=torch.int64, device=dev)

@@ -170,6 +170,7 @@ class TissueModel:
         self._a.update(key_weights=grid_arrays["key_weights"], run_label=grid_arrays["run_label"])
         self._fractions: dict[int, tuple] = {}
         self._step_removed: list = []  # (bit, fresh) of each removal, in the step's backend
+        self._step_written = False
 
     # ------------------------------------------------------------------------------------------- state
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
@@ -211,8 +212,10 @@ class TissueModel:
         ops, a, grid, h = self.ops, self._a, self.grid, self.grid.voxel_size_m
         pose = ops.astype(ops.cat([ops.view(pose_before)[:, None], ops.view(pose_after)[:, None]], 1), ops.float64)
         p, q = pose[..., :3], pose[..., 3:]  # (B, 2, 3), (B, 2, 4)
-        for name in ("step_cut", "step_torn", "stress"):
-            a[name][...] = 0
+        if self._step_written:  # the last step's counts and stress (the fast path writes none)
+            for name in ("step_cut", "step_torn", "stress"):
+                a[name][...] = 0
+            self._step_written = False
         self._step_removed = []
         # No edge point moves farther than the tip's shift plus the turn times the edge's reach from the tip: the
         # step is a no-op unless the bounds of the edges' triangle (tip, shoulders) at either pose come that near
@@ -227,6 +230,7 @@ class TissueModel:
         reach = ops.where(near, reach, -1.0).item()  # the fast path's one host sync; -1: nowhere near
         if reach < 0:
             return
+        self._step_written = True
         substeps = max(1, int(math.ceil(reach / (h / 2))))
         if substeps not in self._fractions:
             t = torch.linspace(0.0, 1.0, substeps + 1, dtype=torch.float64, device=self.device)
