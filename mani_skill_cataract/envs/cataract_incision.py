@@ -621,18 +621,16 @@ class CataractIncisionEnv(BaseEnv):
         w = self._wound
         phi = angle_about_axis(w["external_center_m"])
         sector = self.sector_layout.sector_of(phi)
-        # Measures of a wound that is not there yet read 0 (sector and half read -1 then), not NaN: NaN != NaN
-        # breaks every equality check on info (gymnasium's check_env, replays compared step by step).
-        mm = lambda x: torch.nan_to_num(x * 1e3, nan=0.0).to(torch.float32)  # noqa: E731
         # m, NaN without an external opening: the rules read it every step
         self._entry_inside_limbus = self.eye.limbus_radius_m.to(torch.float32) - w["external_center_m"][:, :2].norm(dim=1)
-        self._wound_info = dict(
-            sector=sector, half=half_of_sector(sector),
-            wound_phi_deg=torch.nan_to_num(torch.rad2deg(phi), nan=0.0).to(torch.float32),
-            entry_inside_limbus_mm=mm(self._entry_inside_limbus),
-            external_width_mm=mm(w["external_width_m"]), internal_width_mm=mm(w["internal_width_m"]),
-            tunnel_length_mm=mm(w["tunnel_length_m"]), perforations=w["internal_perforations"].clone(),
-        )
+        # Measures of a wound that is not there yet read 0 (sector and half read -1 then), not NaN: NaN != NaN
+        # breaks every equality check on info (gymnasium's check_env, replays compared step by step). Converted
+        # together: a wound changes on many steps of an incision.
+        lengths = torch.stack([self._entry_inside_limbus, w["external_width_m"], w["internal_width_m"], w["tunnel_length_m"]])
+        values = torch.nan_to_num(torch.cat([torch.rad2deg(phi)[None], lengths * 1e3]).to(torch.float32), nan=0.0)
+        names = ("wound_phi_deg", "entry_inside_limbus_mm", "external_width_mm", "internal_width_mm", "tunnel_length_mm")
+        self._wound_info = dict(zip(names, values.unbind(0)))
+        self._wound_info.update(sector=sector, half=half_of_sector(sector), perforations=w["internal_perforations"].clone())
 
     def _blade_angle(self) -> torch.Tensor:
         """(B,) angle (rad) between the blade's plane and the iris plane: that of its face normal to the axis."""

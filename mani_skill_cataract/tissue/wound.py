@@ -59,7 +59,7 @@ _NAN = float("nan")
 def _opening(centres: torch.Tensor, env: torch.Tensor, num_envs: int, h: float):
     """Per-env centroid (B, 3) and long-axis extent + h (B,) of voxel centres (N, 3) float64; NaN where empty."""
     dev = centres.device
-    count = torch.zeros(num_envs, dtype=torch.float64, device=dev).index_add_(0, env, torch.ones_like(centres[:, 0]))
+    count = torch.bincount(env, minlength=num_envs).to(torch.float64)
     total = torch.zeros(num_envs, 3, dtype=torch.float64, device=dev).index_add_(0, env, centres)
     some = count > 0
     mean = total / count.clamp(min=1)[:, None]
