@@ -1,6 +1,7 @@
 """The voxel tissue model: grid storage and lookup, sharp-edge cutting, blunt stress and tearing."""
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -220,6 +221,24 @@ def test_the_numpy_and_torch_backends_cut_and_tear_the_same_voxels():
         assert all(torch.equal(x, y) for x, y in zip(a.step_removed(), b.step_removed()))
     m = models["numpy"]
     assert int(m.cut_count[0].sum()) > 100 and int(m.torn_count[1].sum()) > 0  # the walk did cut, and tear
+
+
+def test_a_copied_model_steps_its_own_state():
+    """The step works on array views of the state tensors: a copy (or a pickle) must view its own."""
+    grid = slab_grid(0.05 * MM)
+    model = TissueModel(grid, BLADE, 2)
+    walk = _random_walk(20, seed=2)
+    for before, after in walk[:10]:
+        model.step(before, after)
+    twin = copy.deepcopy(model)
+    removed = model.removed.clone()
+    for before, after in walk[10:]:
+        twin.step(before, after)
+    assert torch.equal(model.removed, removed)  # the original is untouched by the copy's steps
+    for before, after in walk[10:]:
+        model.step(before, after)
+    assert torch.equal(twin.removed, model.removed) and torch.equal(twin.cut_count, model.cut_count)
+    assert not torch.equal(twin.removed, removed)
 
 
 def test_a_wrong_backend_is_refused_with_the_accepted_ones():

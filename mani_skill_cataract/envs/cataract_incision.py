@@ -525,7 +525,7 @@ class CataractIncisionEnv(BaseEnv):
             chamber_depth_mm=self._chamber_depth * 1e3, blade_angle_deg=torch.rad2deg(self._blade_angle()),
         )
         info.update(zip(self._flag_keys, flags.unbind(1)))
-        counts = torch.cat([t.cut_count, t.torn_count, t.step_cut, t.step_torn], 1).split(t.cut_count.shape[1], 1)
+        counts = torch.stack([t.cut_count, t.torn_count, t.step_cut, t.step_torn]).unbind(0)  # copies, contiguous
         info.update(zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), counts))
         info["tissue_stress_m3"] = t.stress_m3.to(torch.float32)
         return info

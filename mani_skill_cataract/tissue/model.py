@@ -145,32 +145,51 @@ class TissueModel:
         # A voxel is bit ``env * bits_per_env + id`` of removed.view(-1); the (bit, label) pairs removed are
         # handled as one int64, ``bit << LABEL_BITS | label``.
         self._bits_per_env = 32 * grid.state_words
+        self._make_step_arrays()
+        self._fractions: dict[int, tuple] = {}
+        self._step_removed: list = []  # (bit, fresh) of each removal, in the step's backend
+        # Only step() writes the step counts and stress (reset and state restores zero them): they are zeroed at
+        # the next step only if the last one wrote them.
+        self._step_written = False
+
+    def _make_step_arrays(self) -> None:
+        """The step's arrays, made once (a step is bound by its count of small calls), in the step's backend; the
+        state's are views of the state tensors, so the step updates those in place."""
+        dev, normal = self.device, self.samples["edge_normal"]
         masks = [1 << b for b in range(31)] + [-(1 << 31)]  # int32's bits, the sign bit's as two's complement
         # Blunt samples of all envs, flat (env-major): the first bit and the (env, label 0) slot of their env.
-        env = torch.arange(num_envs, device=self.device).repeat_interleave(len(self.samples["blunt"]))
-        lo = grid.origin_m.to(self.device)
-        quat_coef, eye = quat_matrix_constants(self.device)
-        # The step's arrays, made once (a step is bound by its count of small calls), in the step's backend; the
-        # state's are views of the tensors above, so the step updates those in place.
+        env = torch.arange(self.num_envs, device=dev).repeat_interleave(len(self.samples["blunt"]))
+        lo = self.grid.origin_m
+        quat_coef, eye = quat_matrix_constants(dev)
         tensors = dict(
             edge_t=self.samples["edge"].T.contiguous(), corners=self.samples["corners"],
             blunt_t=self.samples["blunt"].T.contiguous(),
             lead_x=normal[:, 0].contiguous(), lead_y=(-normal[:, 1]).contiguous(),
-            box_lo=lo, box_hi=lo + torch.tensor(grid.shape, dtype=torch.float64, device=self.device) * grid.voxel_size_m,
+            box_lo=lo, box_hi=lo + torch.tensor(self.grid.shape, dtype=torch.float64, device=dev) * self.grid.voxel_size_m,
             quat_coef=quat_coef, eye=eye,
-            flip=torch.tensor([[1.0], [-1.0]], dtype=torch.float64, device=self.device),
-            bit_masks=torch.tensor(masks, dtype=torch.int32, device=self.device),
+            flip=torch.tensor([[1.0], [-1.0]], dtype=torch.float64, device=dev),
+            bit_masks=torch.tensor(masks, dtype=torch.int32, device=dev),
             blunt_bit0=env * self._bits_per_env, blunt_slot0=env * NUM_LABELS,
-            blunt_volume=self.samples["blunt_volume"].repeat(num_envs), tear_threshold=self.tear_threshold_m3,
+            blunt_volume=self.samples["blunt_volume"].repeat(self.num_envs), tear_threshold=self.tear_threshold_m3,
             removed=self.removed.view(-1), cut_count=self.cut_count, torn_count=self.torn_count,
             step_cut=self.step_cut, step_torn=self.step_torn, stress=self.stress_m3.view(-1),
         )
         self._a = {k: self.ops.view(v) for k, v in tensors.items()}
         grid_arrays = self.grid.arrays(self.ops)
         self._a.update(key_weights=grid_arrays["key_weights"], run_label=grid_arrays["run_label"])
-        self._fractions: dict[int, tuple] = {}
-        self._step_removed: list = []  # (bit, fresh) of each removal, in the step's backend
-        self._step_written = False
+
+    def __getstate__(self) -> dict:
+        # The step's arrays view the state tensors' memory: a copy or a pickle makes them again from its own
+        # tensors (copied arrays would no longer be the tensors).
+        state = dict(self.__dict__)
+        for name in ("_a", "_fractions", "_step_removed"):
+            state.pop(name)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._make_step_arrays()
+        self._fractions, self._step_removed = {}, []
 
     # ------------------------------------------------------------------------------------------- state
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
