@@ -1,6 +1,6 @@
 """The array operations of the tissue model's step, spelled once for two backends: torch and NumPy.
 
-A step of one environment is some 130 small array operations. On the CPU each costs about 7 us as a torch call
+A step of one environment is about a hundred small array operations. On the CPU each costs about 7 us as a torch call
 and about 1.5 us in NumPy, so there the model runs on NumPy views of its torch tensors (``Tensor.numpy()``
 shares the memory: the state stays in torch tensors, which the env, the state dict and the wound code read). On
 CUDA the same code runs on torch, batched over thousands of environments. Only the operations whose names or
