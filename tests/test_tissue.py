@@ -6,9 +6,11 @@ import math
 
 import pytest
 import torch
+from mani_skill.utils.geometry.rotation_conversions import quaternion_multiply
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
+from mani_skill_cataract.rotations import rotation_vector_to_quaternion
 from mani_skill_cataract.tissue.grid import STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
 from mani_skill_cataract.tissue.arrays import BACKENDS
 from mani_skill_cataract.tissue.model import TissueModel
@@ -184,7 +186,7 @@ def test_reset_clears_only_the_given_environments():
 
 
 def _random_walk(steps: int, seed: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Pose pairs of 2 envs wandering into the slab: forward, sideways, up and down, turning a few degrees a
+    """Pose pairs of 2 envs wandering into the slab: forward, sideways, up and down, turning up to 3 degrees a
     step; the second env also descends face first, so it presses and tears."""
     g = torch.Generator().manual_seed(seed)
     u = lambda *shape: torch.rand(*shape, generator=g, dtype=torch.float64) * 2 - 1  # noqa: E731
@@ -193,14 +195,9 @@ def _random_walk(steps: int, seed: int) -> list[tuple[torch.Tensor, torch.Tensor
     out = []
     for _ in range(steps):
         dp = torch.stack([0.1 + 0.1 * u(2), 0.05 * u(2), torch.tensor([0.03, -0.06], dtype=torch.float64) + 0.02 * u(2)], 1) * MM
-        half = 0.5 * math.radians(3.0) * u(2, 3)  # small turns about a random axis
-        dq = torch.cat([torch.ones(2, 1, dtype=torch.float64), half], 1)
-        dq = dq / dq.norm(dim=1, keepdim=True)
-        w1, v1 = dq[:, :1], dq[:, 1:]
-        w2, v2 = q[:, :1], q[:, 1:]
-        q_new = torch.cat([w1 * w2 - (v1 * v2).sum(1, keepdim=True), w1 * v2 + w2 * v1 + torch.cross(v1, v2, dim=1)], 1)
+        turn = rotation_vector_to_quaternion(math.radians(3.0) / math.sqrt(3) * u(2, 3))
         before = torch.cat([p, q], 1)
-        p, q = p + dp, q_new / q_new.norm(dim=1, keepdim=True)
+        p, q = p + dp, quaternion_multiply(turn, q)
         out.append((before, torch.cat([p, q], 1)))
     return out
 

@@ -654,10 +654,10 @@ class CataractIncisionEnv(BaseEnv):
         in_chamber = under & (z < posterior) & (distance[:, 0] < 0)  # the edge's first point is the tip
         return in_cornea, torch.where(in_chamber, posterior - z, torch.zeros_like(z)).to(torch.float32)
 
-    def _update_incision(self) -> None:
-        """After the tissue step: re-measure changed wounds, latch the opening, check the technique rules."""
+    def _update_incision(self, env: torch.Tensor, ids: torch.Tensor) -> None:
+        """After the tissue step, which removed voxels ``(env, ids)``: re-measure changed wounds, latch the
+        opening, check the technique rules."""
         t = self.tissue
-        env, ids = t.step_removed()
         if ids.numel():
             self._measure_wound(self._add_wound(env, ids))
         elif not self.gpu_sim_enabled and not bool(self._opened.any()) and bool((self._tool_state()[1] > 0).all()):
@@ -701,9 +701,9 @@ class CataractIncisionEnv(BaseEnv):
             if self.gpu_sim_enabled:
                 self.scene._gpu_fetch_all()  # ManiSkill fetches only after this hook
             self.tissue.step(self._tcp_before, self._tool_state()[0])
-            self._update_incision()
+            env, ids = self.tissue.step_removed()
+            self._update_incision(env, ids)
             if self._render_device is not None:
-                env, ids = self.tissue.step_removed()
                 for e in torch.unique(env).tolist():
                     self._refresh_wound(e, self._wound_painter.paint(e, ids[env == e]))
 

@@ -19,8 +19,8 @@ class TorchOps:
 
     name = "torch"
     float64, int64 = torch.float64, torch.int64
-    cat, where, floor, sin, arccos, maximum, unique = (
-        torch.cat, torch.where, torch.floor, torch.sin, torch.acos, torch.maximum, torch.unique)
+    cat, where, floor, sin, arccos, maximum, unique, amin, amax = (
+        torch.cat, torch.where, torch.floor, torch.sin, torch.acos, torch.maximum, torch.unique, torch.amin, torch.amax)
 
     @staticmethod
     def view(t: torch.Tensor) -> torch.Tensor:
@@ -42,14 +42,6 @@ class TorchOps:
         return torch.linalg.vector_norm(a, dim=-1)
 
     @staticmethod
-    def amin(a: torch.Tensor, axis: int) -> torch.Tensor:
-        return a.amin(axis)
-
-    @staticmethod
-    def amax(a: torch.Tensor, axis: int) -> torch.Tensor:
-        return a.amax(axis)
-
-    @staticmethod
     def full(n: int, value, like: torch.Tensor) -> torch.Tensor:
         """(n,) of ``value``, with the dtype and device of ``like``."""
         return torch.full((n,), value, dtype=like.dtype, device=like.device)
@@ -60,7 +52,7 @@ class TorchOps:
 
     @staticmethod
     def take(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """Rows ``idx`` of ``a`` (1-D int64 indices)."""
+        """Rows ``idx`` of ``a`` (1-D integer indices)."""
         return a.index_select(0, idx)
 
     @staticmethod
@@ -78,7 +70,8 @@ class NumpyOps:
 
     name = "numpy"
     float64, int64 = np.float64, np.int64
-    cat, where, floor, sin, arccos, maximum = (np.concatenate, np.where, np.floor, np.sin, np.arccos, np.maximum)
+    cat, where, floor, sin, arccos, maximum, amin, amax = (
+        np.concatenate, np.where, np.floor, np.sin, np.arccos, np.maximum, np.amin, np.amax)
 
     @staticmethod
     def unique(a: np.ndarray) -> np.ndarray:
@@ -101,14 +94,6 @@ class NumpyOps:
     @staticmethod
     def norm(a: np.ndarray) -> np.ndarray:
         return np.sqrt((a * a).sum(-1))
-
-    @staticmethod
-    def amin(a: np.ndarray, axis: int) -> np.ndarray:
-        return a.min(axis)
-
-    @staticmethod
-    def amax(a: np.ndarray, axis: int) -> np.ndarray:
-        return a.max(axis)
 
     @staticmethod
     def full(n: int, value, like: np.ndarray) -> np.ndarray:

@@ -210,15 +210,22 @@ class VoxelGrid:
         """Tissue labels (uint8) of voxel ids (all >= 0)."""
         return self.run_label[self.run_of(ids)]
 
+    def locate(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Runs (int64), offsets within their runs and keys ``c * nz + k`` of voxel ids (all >= 0)."""
+        run = self.run_of(ids)
+        offset = ids - self.run_id0[run]
+        return run, offset, self.run_key[run] + offset
+
+    def key_indices(self, key: torch.Tensor) -> torch.Tensor:
+        """Voxel indices (i, j, k) (int64, (..., 3)) of voxel keys."""
+        nx, ny, nz = self.shape
+        col = key // nz
+        return torch.stack([col // ny, col % ny, key % nz], dim=-1)
+
     @single_threaded_on_cpu
     def indices(self, ids: torch.Tensor) -> torch.Tensor:
         """Voxel indices (i, j, k) (int64, (..., 3)) of voxel ids (all >= 0)."""
-        nx, ny, nz = self.shape
-        run = self.run_of(ids)
-        key = self.run_key[run] + (ids - self.run_id0[run])
-        k = key % nz
-        col = key // nz
-        return torch.stack([col // ny, col % ny, k], dim=-1)
+        return self.key_indices(self.locate(ids)[2])
 
     def centers(self, ids: torch.Tensor) -> torch.Tensor:
         """World centres (float64, (..., 3)) of voxel ids (all >= 0)."""

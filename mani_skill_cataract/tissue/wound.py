@@ -42,6 +42,7 @@ Everything is batched torch except the connected-components step, which runs on 
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -98,6 +99,12 @@ def count_openings(columns: np.ndarray, voxel_size_m: float) -> int:
     return int((sizes >= min_columns).sum())
 
 
+@functools.lru_cache(maxsize=None)
+def _cornea_labels(device: torch.device) -> torch.Tensor:
+    """The corneal layers' labels (uint8) on ``device``, made once: read, never written."""
+    return torch.tensor([int(t) for t in CORNEA_LAYERS], dtype=torch.uint8, device=device)
+
+
 def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Of removed voxels ``(env, ids)``: the corneal ones at the external and at the internal surface.
 
@@ -113,18 +120,14 @@ def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> 
     # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved. The voxel
     # above one is stored when it is in the same run or the next run starts right above it in the same column
     # (runs are sorted by key); likewise below.
-    nx, ny, nz = grid.shape
-    last = len(grid.run_key) - 1
-    run = grid.run_of(ids)
-    offset = ids - grid.run_id0[run]
-    key = grid.run_key[run] + offset
-    k = key % nz
+    nz, last = grid.shape[2], len(grid.run_key) - 1
+    run, offset, key = grid.locate(ids)
+    ijk = grid.key_indices(key)
+    k = ijk[:, 2]
     next_run, prev_run = (run + 1).clamp(max=last), (run - 1).clamp(min=0)
     above = (offset < grid.run_length[run] - 1) | ((grid.run_key[next_run] == key + 1) & (run < last) & (k < nz - 1))
     below = (offset > 0) | ((grid.run_key[prev_run] + grid.run_length[prev_run] == key) & (run > 0) & (k > 0))
-    cornea = torch.isin(grid.run_label[run], torch.tensor([int(t) for t in CORNEA_LAYERS], dtype=torch.uint8, device=dev))
-    col = key // nz
-    ijk = torch.stack([col // ny, col % ny, k], dim=-1)
+    cornea = torch.isin(grid.run_label[run], _cornea_labels(dev))
     return {name: (env[sel], ijk[sel]) for name, sel in (("external", cornea & ~above), ("internal", cornea & ~below))}
 
 
