@@ -63,24 +63,18 @@ def start_pose(env, back_m: float = 0.0) -> torch.Tensor:
 
 class Timed:
     """Wraps an env's ``tissue.step`` (an instance attribute shadows the method) to time each call, and counts
-    its grid's lookups (``grid.find``)."""
+    the steps that wrote any state (the others took the fast path, which looks nothing up)."""
 
     def __init__(self, model):
         self.model, self.inner, self.times = model, model.step, []
-        self.lookups = 0
+        self.written = 0
         model.step = self
-        inner_find = model.grid.find  # every lookup of voxels in the grid's runs goes through it
-
-        def find(*a, **k):
-            self.lookups += 1
-            return inner_find(*a, **k)
-
-        model.grid.find = find
 
     def __call__(self, *args, **kwargs):
         t0 = time.perf_counter()
         out = self.inner(*args, **kwargs)
         self.times.append(time.perf_counter() - t0)
+        self.written += self.model._step_written
         return out
 
 
@@ -102,11 +96,11 @@ def episode(env, timed: Timed | None, args) -> dict:
     u.agent.robot.set_qpos(start_pose(env, args.approach_mm * 1e-3))
     if timed:
         timed.times.clear()
-        timed.lookups = 0
+        timed.written = 0
     out["approach_s"] = run_steps(env, INTO, args.approach_steps) / args.approach_steps
     if timed:
         out["approach_model_s"] = sum(timed.times) / len(timed.times)
-        out["approach_lookups"] = timed.lookups
+        out["approach_written"] = timed.written
         timed.times.clear()
     env.reset(seed=0)
     u.agent.robot.set_qpos(start_pose(env))
@@ -201,7 +195,7 @@ def main() -> None:
     print("\nenv.step, model off vs on (medians over rounds; time ratio = step time on / off)")
     print(f"  {'':7s} {'---------------- incision ----------------':>52s} {'-------------- approach (fast path) -----------':>48s}")
     print(f"  {'voxel':>7s} {'steps/s':>8s} {'time ratio':>11s} {'model ms':>9s} {'share':>6s} {'max ms':>7s} {'cut':>9s} {'torn':>5s} "
-          f"{'steps/s':>9s} {'time ratio':>11s} {'model ms':>9s} {'lookups':>8s}")
+          f"{'steps/s':>9s} {'time ratio':>11s} {'model ms':>9s} {'written':>8s}")
     print(f"  {'off':>7s} {1 / med(off, 'cut_s'):8.1f} {'':>11s} {'':>9s} {'':>6s} {'':>7s} {'':>9s} {'':>5s} {1 / med(off, 'approach_s'):9.1f}")
     summary = {}
     for mm in args.sizes_mm:
@@ -211,10 +205,10 @@ def main() -> None:
         print(f"  {mm:5g}mm {1 / med(rows, 'cut_s'):8.1f} {summary[mm]['ratio']:11.3f} {summary[mm]['model_ms']:9.3f} {share:6.3f} "
               f"{med(rows, 'cut_model_max_s', 1e3):7.2f} {rows[-1]['cut_voxels']:9d} {rows[-1]['torn_voxels']:5d} "
               f"{1 / med(rows, 'approach_s'):9.1f} {ratio(rows, 'approach_s'):11.3f} {med(rows, 'approach_model_s', 1e3):9.4f} "
-              f"{max(row['approach_lookups'] for row in rows):8d}")
+              f"{max(row['approach_written'] for row in rows):8d}")
     print("  (share: model ms / the model-off step; time ratio: the env step, task measures included, on / off;")
     print("   cut/torn: voxels removed over one incision; max ms: median over rounds of the slowest model step;")
-    print("   lookups: grid lookups during the approach, 0 = the fast path every step)")
+    print("   written: approach steps that wrote state (looked voxels up), 0 = the fast path every step)")
 
     print("\ngoals")
     for mm, label, met, value in (

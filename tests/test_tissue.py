@@ -12,7 +12,7 @@ from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
 from mani_skill_cataract.rotations import rotation_vector_to_quaternion
 from mani_skill_cataract.tissue.grid import STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
-from mani_skill_cataract.tissue.arrays import BACKENDS
+from mani_skill_cataract.tissue.arrays import BACKENDS, resolve_backend
 from mani_skill_cataract.tissue.model import TissueModel
 
 MM = 1e-3
@@ -202,22 +202,29 @@ def _random_walk(steps: int, seed: int) -> list[tuple[torch.Tensor, torch.Tensor
     return out
 
 
-def test_the_numpy_and_torch_backends_cut_and_tear_the_same_voxels():
-    """On the CPU the step runs on NumPy views of the state, on CUDA on torch: both give the same state."""
+def test_the_compiled_numpy_and_torch_steps_cut_and_tear_the_same_voxels():
+    """On the CPU the step is compiled, on CUDA batched torch (and batched NumPy on the CPU on request): all give
+    the same state."""
     grid = slab_grid(0.05 * MM)
     models = {b: TissueModel(grid, BLADE, 2, backend=b) for b in BACKENDS}
-    assert models["numpy"].ops.name == "numpy" and models["torch"].ops.name == "torch"
-    for before, after in _random_walk(30, seed=1):
+    assert TissueModel(grid, BLADE, 1).backend == "numba"  # the CPU's default
+    assert {b: m.ops.name for b, m in models.items()} == dict(numba="numpy", numpy="numpy", torch="torch")
+    far = torch.tensor([[0.0, 0.0, 0.05, 1.0, 0.0, 0.0, 0.0]] * 2, dtype=torch.float64)
+    walk = _random_walk(30, seed=1)
+    # A step nowhere near the tissue after a cutting one clears the step counts and writes nothing.
+    for before, after in walk[:15] + [(far, far)] + walk[15:]:
         for m in models.values():
             m.step(before, after)
-        a, b = models.values()
-        assert torch.equal(a.removed, b.removed)
-        for name in ("cut_count", "torn_count", "step_cut", "step_torn"):
-            assert torch.equal(getattr(a, name), getattr(b, name)), name
-        assert torch.allclose(a.stress_m3, b.stress_m3, rtol=1e-12, atol=0)
-        assert all(torch.equal(x, y) for x, y in zip(a.step_removed(), b.step_removed()))
-    m = models["numpy"]
-    assert int(m.cut_count[0].sum()) > 100 and int(m.torn_count[1].sum()) > 0  # the walk did cut, and tear
+        reference = models["numba"]
+        for name, m in models.items():
+            assert torch.equal(m.removed, reference.removed), name
+            for count in ("cut_count", "torn_count", "step_cut", "step_torn"):
+                assert torch.equal(getattr(m, count), getattr(reference, count)), (name, count)
+            assert torch.allclose(m.stress_m3, reference.stress_m3, rtol=1e-12, atol=0), name
+            assert all(torch.equal(x, y) for x, y in zip(m.step_removed(), reference.step_removed())), name
+        if after is far:
+            assert not reference.step_cut.any() and not reference.step_removed()[0].numel()
+    assert int(reference.cut_count[0].sum()) > 100 and int(reference.torn_count[1].sum()) > 0  # the walk did cut, and tear
 
 
 def test_a_copied_model_steps_its_own_state():
@@ -239,5 +246,9 @@ def test_a_copied_model_steps_its_own_state():
 
 
 def test_a_wrong_backend_is_refused_with_the_accepted_ones():
-    with pytest.raises(ValueError, match=r"backend='cupy' is not accepted; use one of \('numpy', 'torch'\) or None"):
+    with pytest.raises(ValueError, match=r"backend='cupy' is not accepted; use one of \('numba', 'numpy', 'torch'\) or None"):
         TissueModel(slab_grid(0.1 * MM), BLADE, 1, backend="cupy")
+    for backend in ("numba", "numpy"):  # CPU steps (the check needs no CUDA device)
+        with pytest.raises(ValueError, match=rf"backend='{backend}' needs tensors on the CPU, not on cuda:0; use backend='torch'"):
+            resolve_backend(torch.device("cuda:0"), backend)
+    assert resolve_backend(torch.device("cuda:0")) == "torch"

@@ -1,17 +1,19 @@
-"""The array operations of the tissue model's step, spelled once for two backends: torch and NumPy.
+"""The array operations of the tissue model's batched step, spelled once for two backends: torch and NumPy.
 
 A step of one environment is about a hundred small array operations. On the CPU each costs about 7 us as a torch call
-and about 1.5 us in NumPy, so there the model runs on NumPy views of its torch tensors (``Tensor.numpy()``
-shares the memory: the state stays in torch tensors, which the env, the state dict and the wound code read). On
-CUDA the same code runs on torch, batched over thousands of environments. Only the operations whose names or
-signatures differ between the two are here; operators (``+``, ``@``, ``&``, ``<<``, indexing) are shared.
+and about 1.5 us in NumPy; the CPU's default is the compiled step (:mod:`~mani_skill_cataract.tissue.kernel`), and
+the batched step runs there on NumPy views of the model's torch tensors (``Tensor.numpy()`` shares the memory: the
+state stays in torch tensors, which the env, the state dict and the wound code read). On CUDA the same code runs on
+torch, batched over thousands of environments. Only the operations whose names or signatures differ between the two
+are here; operators (``+``, ``@``, ``&``, ``<<``, indexing) are shared.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-BACKENDS = ("numpy", "torch")
+# The step's backends: compiled (numba) and batched NumPy on the CPU, batched torch anywhere.
+BACKENDS = ("numba", "numpy", "torch")
 
 
 class TorchOps:
@@ -114,12 +116,18 @@ class NumpyOps:
     index_add = staticmethod(np.add.at)
 
 
-def ops_for(device: torch.device, backend: str | None = None):
-    """The backend for tensors on ``device``: NumPy on the CPU, torch elsewhere, unless ``backend`` names one."""
+def resolve_backend(device: torch.device, backend: str | None = None) -> str:
+    """The step's backend for tensors on ``device``: ``backend``, or by default the compiled step on the CPU and
+    torch elsewhere; ValueError for a name that is not one or cannot run there."""
     if backend is None:
-        backend = "numpy" if device.type == "cpu" else "torch"
+        backend = "numba" if device.type == "cpu" else "torch"
     if backend not in BACKENDS:
-        raise ValueError(f"backend={backend!r} is not accepted; use one of {BACKENDS} or None (NumPy on the CPU, torch elsewhere)")
-    if backend == "numpy" and device.type != "cpu":
-        raise ValueError(f"backend='numpy' needs tensors on the CPU, not on {device}; use backend='torch' or None")
-    return NumpyOps if backend == "numpy" else TorchOps
+        raise ValueError(f"backend={backend!r} is not accepted; use one of {BACKENDS} or None (numba on the CPU, torch elsewhere)")
+    if backend != "torch" and device.type != "cpu":
+        raise ValueError(f"backend={backend!r} needs tensors on the CPU, not on {device}; use backend='torch' or None")
+    return backend
+
+
+def ops_for(backend: str):
+    """The array operations of a backend's batched step (the compiled step's state is NumPy views as well)."""
+    return TorchOps if backend == "torch" else NumpyOps

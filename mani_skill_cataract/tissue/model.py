@@ -14,8 +14,9 @@ Per environment the state is one bit per stored voxel (removed or not) plus cumu
 3. **tears**: where a tissue's stress exceeds its threshold (:data:`TEAR_THRESHOLD_M3`), the voxels under the
    pressing samples are removed and counted as torn.
 
-Removed voxels no longer resist the blade. The state is batched torch on the env's device; the step runs on
-NumPy views of it on the CPU, where torch's per-call cost would dominate (:mod:`~mani_skill_cataract.tissue.arrays`).
+Removed voxels no longer resist the blade. The state is batched torch on the env's device. On the CPU the step
+is compiled (:mod:`~mani_skill_cataract.tissue.kernel`), since array calls' per-call cost would dominate; on CUDA it
+runs batched in torch (:mod:`~mani_skill_cataract.tissue.arrays`).
 """
 from __future__ import annotations
 
@@ -27,7 +28,8 @@ import torch
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy.tissue import Tissue
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
-from mani_skill_cataract.tissue.arrays import ops_for
+from mani_skill_cataract.tissue import kernel
+from mani_skill_cataract.tissue.arrays import NumpyOps, ops_for, resolve_backend
 from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
 
 NUM_LABELS = len(Tissue)
@@ -116,9 +118,9 @@ def slerp(ops, q, dot, theta, weights, flip):
 class TissueModel:
     """Cut state of ``num_envs`` environments sharing one voxel grid.
 
-    The state is torch tensors on ``device`` (``removed``, the counts, ``stress_m3``); :meth:`step` runs on the
-    array backend ``backend`` (see :mod:`~mani_skill_cataract.tissue.arrays`; default NumPy views of the tensors
-    on the CPU, torch elsewhere), and both give the same cuts.
+    The state is torch tensors on ``device`` (``removed``, the counts, ``stress_m3``); :meth:`step` runs on
+    ``backend`` (:data:`~mani_skill_cataract.tissue.arrays.BACKENDS`): by default compiled on the CPU (``"numba"``),
+    batched torch elsewhere; ``"numpy"`` is the batched step on NumPy views on the CPU. All give the same cuts.
     """
 
     def __init__(self, grid: VoxelGrid, blade: BladeGeometry, num_envs: int, device: torch.device | str = "cpu",
@@ -126,7 +128,8 @@ class TissueModel:
         self.grid = grid.to(device)
         self.num_envs = num_envs
         self.device = torch.device(device)
-        self.ops = ops_for(self.device, backend)
+        self.backend = resolve_backend(self.device, backend)
+        self.ops = ops_for(self.backend)
         self.samples = {k: v.to(self.device) for k, v in blade_samples(blade, grid.voxel_size_m).items()}
         thresholds = dict(TEAR_THRESHOLD_M3)
         thresholds.update(tear_threshold_m3 or {})
@@ -147,7 +150,7 @@ class TissueModel:
         self._bits_per_env = 32 * grid.state_words
         self._make_step_arrays()
         self._fractions: dict[int, tuple] = {}
-        self._step_removed: list = []  # (bit, fresh) of each removal, in the step's backend
+        self._step_removed: list = []  # the bits each removal of the last step removed, in the step's backend
         # Only step() writes the step counts and stress (reset and state restores zero them): they are zeroed at
         # the next step only if the last one wrote them.
         self._step_written = False
@@ -177,13 +180,24 @@ class TissueModel:
         self._a = {k: self.ops.view(v) for k, v in tensors.items()}
         grid_arrays = self.grid.arrays(self.ops)
         self._a.update(key_weights=grid_arrays["key_weights"], run_label=grid_arrays["run_label"])
+        if self.backend == "numba":
+            g, s = self.grid.arrays(NumpyOps), {k: v.numpy() for k, v in self.samples.items()}
+            a = self._a
+            self._kernel_args = (
+                self.grid.voxel_size_m, s["edge"], a["lead_x"], a["lead_y"], s["corners"], s["blunt"], s["blunt_volume"],
+                self._edge_reach, a["box_lo"], a["box_hi"], g["origin_m"], np.array(self.grid.shape, dtype=np.int64),
+                g["col_run"], g["col_k_lo"], g["col_k_hi"], g["run_key"], g["run_length"], g["run_id0"], g["run_label"],
+                np.array(self.grid._steps, dtype=np.int64), self.grid._last_run, self._bits_per_env, a["bit_masks"],
+                a["removed"], a["cut_count"], a["torn_count"], a["step_cut"], a["step_torn"], self.stress_m3.numpy(),
+                a["tear_threshold"],
+            )
 
     def __getstate__(self) -> dict:
         # The step's arrays view the state tensors' memory: a copy or a pickle makes them again from its own
         # tensors (copied arrays would no longer be the tensors).
         state = dict(self.__dict__)
-        for name in ("_a", "_fractions", "_step_removed"):
-            state.pop(name)
+        for name in ("_a", "_fractions", "_step_removed", "_kernel_args"):
+            state.pop(name, None)
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -215,16 +229,23 @@ class TissueModel:
         code = ops.unique(code)  # a bit always has one label: the codes sort, and repeat, as the bits
         bit, label = code >> LABEL_BITS, code & (2**LABEL_BITS - 1)
         word, mask, fresh = self._masks(bit)
-        self._step_removed.append((bit, fresh))
+        self._step_removed.append(bit[fresh])
         # The fresh bits are distinct and not yet set, so adding them is OR-ing them in (int32 wraps the sign
         # bit); the others add 0.
         ops.index_add(self._a["removed"], word, mask * fresh)
         ops.index_add(counts.reshape(-1), bit // self._bits_per_env * NUM_LABELS + label, ops.astype(fresh, ops.int64))
 
     # ------------------------------------------------------------------------------------------- stepping
-    @single_threaded_on_cpu
     def step(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
         """Advance the cut state by one control step; poses are (B, 7) world p + wxyz q of the blade tip."""
+        if self.backend != "numba":
+            return self._step_batched(pose_before, pose_after)
+        written, bits = kernel.step(pose_before.numpy(), pose_after.numpy(), *self._kernel_args, self._step_written)
+        self._step_written, self._step_removed = written == 0, [bits]
+
+    @single_threaded_on_cpu
+    def _step_batched(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
+        """The step as batched array operations of ``self.ops`` (see :mod:`~mani_skill_cataract.tissue.arrays`)."""
         # Few ops: a step is bound by its count of array calls (and at fine voxels by the sweep's points). The
         # arithmetic on each point is that of the plain per-point formulas to the bit, so that batching and
         # skipping repeated voxels do not change which voxels are cut or torn.
@@ -307,7 +328,7 @@ class TissueModel:
         if not self._step_removed:
             empty = torch.zeros(0, dtype=torch.int64, device=self.device)
             return empty, empty
-        bit = self.ops.tensor(self.ops.cat([b[fresh] for b, fresh in self._step_removed]))
+        bit = self.ops.tensor(self.ops.cat(self._step_removed))
         env = bit // self._bits_per_env
         return env, bit - env * self._bits_per_env
 
