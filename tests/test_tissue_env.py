@@ -130,3 +130,30 @@ def test_a_reset_clears_the_wound(env):
     obs, _ = env.reset(seed=0)
     assert torch.equal(obs["sensor_data"]["top"]["rgb"], obs_clean["sensor_data"]["top"]["rgb"])
     clean.close()
+
+
+def _cut(env, steps: int = 10):
+    env.reset(seed=0)
+    start_at_temporal_limbus(env)
+    for _ in range(steps):
+        obs, *_ = env.step(INTO)
+    return obs
+
+
+def test_with_state_obs_the_wound_is_painted_when_something_renders(env):
+    """Steps queue the wound's painting, and every render path paints it first: with state obs no step paints."""
+    state = gym.make(ENV_ID, obs_mode="state", render_mode="rgb_array", control_mode="pd_ee_delta_pose")
+    u = state.unwrapped
+    state.reset(seed=0)
+    clean_view = state.render().clone()
+    _cut(state)
+    assert u._unpainted  # queued by the steps
+    sensors = u.get_sensor_images()
+    assert not u._unpainted
+    obs = _cut(env)  # the same cut with rgb obs
+    for cam in ("top", "side", "corner"):
+        assert torch.equal(sensors[cam]["rgb"][0], obs["sensor_data"][cam]["rgb"][0]), cam
+    _cut(state)
+    assert u._unpainted
+    assert (state.render() != clean_view).any() and not u._unpainted
+    state.close()

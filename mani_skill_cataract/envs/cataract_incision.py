@@ -324,6 +324,7 @@ class CataractIncisionEnv(BaseEnv):
         """Per sub-scene, the textured tiles that show the wound (see :mod:`mani_skill_cataract.tissue.visual`)."""
         folder = wound_tile_dir(params, grid)
         self._wound_painter = WoundPainter(grid, self.num_envs)
+        self._unpainted: list[tuple[torch.Tensor, torch.Tensor]] = []  # (env, ids) removed since the last paint
         self._wound_textures: dict[tuple[int, int, int], sapien.render.RenderTexture2D] = {}
         self._wound_bodies: dict[tuple[int, int, int], list] = {}
         self.wound_tiles: dict[tuple[int, int], Actor] = {}
@@ -361,10 +362,38 @@ class CataractIncisionEnv(BaseEnv):
             self._wound_textures[(env, ti, tj)].upload(np.ascontiguousarray(image))
             self._show_tile((env, ti, tj), bool(image[..., 3].any()))
 
+    def _paint_wound(self) -> None:
+        """Paint what steps removed since the last paint. Steps only queue it and every render path paints first
+        (:meth:`_get_obs_sensor_data`, :meth:`render_human`, :meth:`render_rgb_array`, :meth:`render_all`), so an
+        env that steps with state obs and renders now and then does not paint and upload textures every step."""
+        if self.tissue is None or self._render_device is None or not self._unpainted:
+            return
+        env, ids = (torch.cat(x) for x in zip(*self._unpainted))
+        self._unpainted = []
+        for e in torch.unique(env).tolist():
+            self._refresh_wound(e, self._wound_painter.paint(e, ids[env == e]))
+
+    def _get_obs_sensor_data(self, apply_texture_transforms: bool = True) -> dict:
+        self._paint_wound()
+        return super()._get_obs_sensor_data(apply_texture_transforms)
+
+    def render_human(self):
+        self._paint_wound()
+        return super().render_human()
+
+    def render_rgb_array(self, camera_name: str | None = None):
+        self._paint_wound()
+        return super().render_rgb_array(camera_name)
+
+    def render_all(self):
+        self._paint_wound()
+        return super().render_all()
+
     def _repaint_wound(self, envs) -> None:
         """Repaint environments from their whole cut state (after a reset or a state restore)."""
         if self.tissue is None or self._render_device is None:
             return
+        self._paint_wound()  # the queue's other envs; these are repainted whole below
         for env in envs:
             held = self._wound_painter.painted_tiles(env)
             self._wound_painter.clear(env)
@@ -703,9 +732,8 @@ class CataractIncisionEnv(BaseEnv):
             self.tissue.step(self._tcp_before, self._tool_state()[0])
             env, ids = self.tissue.step_removed()
             self._update_incision(env, ids)
-            if self._render_device is not None:
-                for e in torch.unique(env).tolist():
-                    self._refresh_wound(e, self._wound_painter.paint(e, ids[env == e]))
+            if self._render_device is not None and ids.numel():
+                self._unpainted.append((env, ids))
 
     def get_state_dict(self):
         # Without dynamic actors ManiSkill returns an empty "actors" group, which trajectory files drop (and
