@@ -1,6 +1,6 @@
 """Cost of the voxel tissue model of CataractIncision-v1: memory, grid build time, and time per env step.
 
-    MANI_SKILL_CATARACT_CACHE=/tmp/msc_cache python benchmarks/tissue_step.py [--sizes-mm 0.1 0.05 0.02 0.01] [--rounds 15] [--torch-threads 1]
+    MANI_SKILL_CATARACT_CACHE=/tmp/msc_cache python benchmarks/tissue_step.py [--sizes-mm 0.1 0.05 0.02 0.01] [--rounds 15] [--torch-threads 1] [--backend numba]
 
 For each voxel size it reports:
 
@@ -22,9 +22,11 @@ For each voxel size it reports:
 
 Shared machines are noisy, so the environments are stepped in turns, round after round (the order rotates),
 and each ratio is the median over rounds of the per-round ratio of mean step times (model on / model off,
-so 1.10 = the model adds 10 %). The model's steps are many small torch ops: on a busy machine torch's
-intra-op threads can stall on each other and multiply its time; ``--torch-threads 1`` shows the cost without
-that (the threads in use are printed). Goals (issue 3): at the default 0.05 mm the model adds at most 10 % to a
+so 1.10 = the model adds 10 %). On the CPU the model's step is compiled (``TissueModel(..., backend="numba")``,
+the default there); ``--backend numpy`` or ``torch`` measures the batched step instead (the one CUDA runs). The
+task's own per-step work is many small torch ops: on a busy machine torch's intra-op threads can stall on each
+other and multiply its time; ``--torch-threads 1`` shows the cost without that (the threads in use are
+printed). Goals (issue 3): at the default 0.05 mm the model adds at most 10 % to a
 state-obs step; at 0.01 mm a model step costs at most 2 ms for one environment.
 """
 from __future__ import annotations
@@ -41,6 +43,8 @@ import torch
 import mani_skill_cataract  # noqa: F401  (registers the task)
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.paths import cache_dir
+from mani_skill_cataract.tissue.arrays import BACKENDS
+from mani_skill_cataract.tissue.model import TissueModel
 from mani_skill_cataract.tissue.store import grid_for_eye
 
 ENV_ID = "CataractIncision-v1"
@@ -129,6 +133,8 @@ def main() -> None:
     parser.add_argument("--control-mode", default="pd_ee_delta_pose")
     parser.add_argument("--torch-threads", type=int, default=None,
                         help="torch.set_num_threads (default: torch's own); 1 avoids thread stalls on a busy machine")
+    parser.add_argument("--backend", choices=BACKENDS, default="numba",
+                        help="the tissue model's step: compiled (the CPU's default) or batched NumPy / torch")
     args = parser.parse_args()
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
@@ -137,7 +143,7 @@ def main() -> None:
                               control_mode=args.control_mode, voxel_size_m=h)
 
     print(f"{ENV_ID} tissue model, 1 env, CPU sim, obs state, render_backend none, control {args.control_mode}, "
-          f"torch threads {torch.get_num_threads()}")
+          f"torch threads {torch.get_num_threads()}, model step {args.backend}")
     print(f"grid cache: {cache_dir()}")
 
     # 1. Grids: build (or load) each one first, before any timing, so a build does not disturb the rounds.
@@ -163,7 +169,10 @@ def main() -> None:
         envs[mm] = make(mm * 1e-3)
         envs[mm].reset(seed=0)
         build[mm]["env_s"] = time.perf_counter() - t0
-        model = envs[mm].unwrapped.tissue
+        u = envs[mm].unwrapped
+        if args.backend != u.tissue.backend:  # the same model with another step (its state is still clear)
+            u.tissue = TissueModel(u.tissue.grid, u.agent.blade, u.num_envs, u.device, u.tear_threshold_m3, backend=args.backend)
+        model = u.tissue
         build[mm]["state"] = model.removed.numel() * model.removed.element_size()
         timers[mm] = Timed(model)
     for name, env in envs.items():  # warm-up

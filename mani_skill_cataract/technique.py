@@ -104,10 +104,6 @@ class TechniqueRules:
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
-    @property
-    def terminal_mask(self) -> torch.Tensor:
-        return torch.tensor([f in self.terminal_flags for f in TECHNIQUE_FLAGS])
-
     def violations(
         self,
         *,
@@ -120,7 +116,7 @@ class TechniqueRules:
         internal_width_m: torch.Tensor,
         blade_width_m: float,
         voxel_size_m: float,
-        blade_angle_rad: torch.Tensor,
+        blade_angle_deg: torch.Tensor,
         tip_in_cornea: torch.Tensor,
         perforations: torch.Tensor,
         chamber_depth_m: torch.Tensor,
@@ -137,14 +133,13 @@ class TechniqueRules:
         inside = entry_inside_limbus_m
         max_width = blade_width_m + self.max_wound_excess_mm * mm + WIDTH_ALLOWANCE_VOXELS * voxel_size_m
         lo_deg, hi_deg = self.blade_angle_deg
-        angle_deg = torch.rad2deg(blade_angle_rad)
         flags = {
             "entry_too_posterior": (inside < self.entry_band_mm[0] * mm) | (limbus_cut > 0),
             "entry_too_central": inside > self.entry_band_mm[1] * mm,
             "tunnel_too_short": opened & (tunnel_length_m < self.tunnel_length_mm[0] * mm),
             "tunnel_too_long": opened & (tunnel_length_m > self.tunnel_length_mm[1] * mm),
             "wound_too_wide": (external_width_m > max_width) | (internal_width_m > max_width),
-            "blade_angle": tip_in_cornea & (perforations == 0) & ((angle_deg < lo_deg) | (angle_deg > hi_deg)),
+            "blade_angle": tip_in_cornea & (perforations == 0) & ((blade_angle_deg < lo_deg) | (blade_angle_deg > hi_deg)),
             "chamber_too_deep": chamber_depth_m > self.max_chamber_depth_mm * mm,
             "multiple_perforations": withdrawn & (perforations > self.max_perforations),
             "blunt_tear": torn > 0,

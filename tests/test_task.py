@@ -71,7 +71,7 @@ def _measurements(**changes):
         withdrawn=torch.tensor([True]),
         tunnel_length_m=torch.tensor([1.9e-3]), external_width_m=torch.tensor([2.8e-3]),
         internal_width_m=torch.tensor([2.5e-3]), blade_width_m=2.75e-3, voxel_size_m=0.05e-3,
-        blade_angle_rad=torch.tensor([math.radians(25.0)]), tip_in_cornea=torch.tensor([True]),
+        blade_angle_deg=torch.tensor([25.0]), tip_in_cornea=torch.tensor([True]),
         perforations=torch.tensor([1]), chamber_depth_m=torch.tensor([0.5e-3]), torn=torch.tensor([0]),
     )
     m.update({k: v if k in ("blade_width_m", "voxel_size_m") else torch.tensor([v]) for k, v in changes.items()})
@@ -88,8 +88,8 @@ def _measurements(**changes):
         (dict(tunnel_length_m=2.7e-3), "tunnel_too_long"),
         (dict(external_width_m=2.75e-3 + 0.3e-3 + WIDTH_ALLOWANCE_VOXELS * 0.05e-3 + 0.01e-3), "wound_too_wide"),
         (dict(internal_width_m=3.2e-3), "wound_too_wide"),
-        (dict(blade_angle_rad=math.radians(5.0), perforations=0), "blade_angle"),
-        (dict(blade_angle_rad=math.radians(50.0), perforations=0), "blade_angle"),
+        (dict(blade_angle_deg=5.0, perforations=0), "blade_angle"),
+        (dict(blade_angle_deg=50.0, perforations=0), "blade_angle"),
         (dict(chamber_depth_m=1.6e-3), "chamber_too_deep"),
         (dict(perforations=2), "multiple_perforations"),
         (dict(torn=1), "blunt_tear"),
@@ -107,8 +107,8 @@ def test_rules_wait_for_their_moment():
     # The tunnel is judged only once the chamber is entered; the angle only in the cornea before perforating.
     assert not rules.violations(**_measurements(opened=False, tunnel_length_m=0.3e-3)).any()
     assert not rules.violations(**_measurements(withdrawn=False, perforations=3)).any()
-    assert not rules.violations(**_measurements(blade_angle_rad=math.radians(5.0), perforations=1)).any()
-    assert not rules.violations(**_measurements(blade_angle_rad=math.radians(5.0), perforations=0, tip_in_cornea=False)).any()
+    assert not rules.violations(**_measurements(blade_angle_deg=5.0, perforations=1)).any()
+    assert not rules.violations(**_measurements(blade_angle_deg=5.0, perforations=0, tip_in_cornea=False)).any()
     nan = float("nan")
     assert not rules.violations(**_measurements(entry_inside_limbus_m=nan, tunnel_length_m=nan, external_width_m=nan)).any()
 
@@ -184,6 +184,28 @@ def test_wrong_tissue_fails_and_ends_the_episode():
     reward, terminated, info = straight_cut(env, inside_mm=-0.3)[-1]
     assert terminated and bool(info["fail"][0]) and not bool(info["success"][0])
     assert reward == pytest.approx(DEFAULT_REWARD["reward_fail"]) and int(info["tissue_cut"][0, int(Tissue.LIMBUS)]) > 0
+    env.close()
+
+
+def test_an_info_kept_does_not_change_as_the_env_steps_on():
+    """Every step's info holds its own values, even where the env updates its state in place (on the CPU
+    evaluate() works on NumPy views of that state)."""
+    env = make("high_poly")
+    snapshots, step = [], env.step
+
+    def recording_step(action):
+        out = step(action)
+        snapshots.append({k: v.clone() for k, v in out[4].items()})
+        return out
+
+    env.step = recording_step
+    steps = straight_cut(env, tilt_up_deg=5.0)  # counts, flags, the openings and the depth all change on the way
+    assert len({int(info["tissue_cut"].sum()) for _, _, info in steps}) > 10
+    for (_, _, info), snapshot in zip(steps, snapshots, strict=True):
+        assert info.keys() == snapshot.keys()
+        for key, value in info.items():
+            if key != "elapsed_steps":  # ManiSkill's own entry: its step counter itself on the CPU sim
+                assert torch.equal(value, snapshot[key]), key
     env.close()
 
 

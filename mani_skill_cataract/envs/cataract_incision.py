@@ -93,6 +93,7 @@ from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
+from mani_skill_cataract.tissue.arrays import NumpyOps, TorchOps
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
 from mani_skill_cataract.tissue.wound import OPENINGS, measure_opening, measure_openings, surface_voxels, tunnel_length, wound_geometry
@@ -497,11 +498,12 @@ class CataractIncisionEnv(BaseEnv):
             extra["target_sector"] = torch.nn.functional.one_hot(self._target, len(SECTOR_NAMES)).to(torch.float32)
         if self.tissue is not None and self.obs_mode_struct.use_state:
             # A compact summary, never the grid: voxels removed and stress per tissue, and how deep the tip is.
-            extra.update(
-                tissue_removed=(self.tissue.cut_count + self.tissue.torn_count).to(torch.float32),
-                tissue_stress_m3=self.tissue.stress_m3.to(torch.float32),
-                tip_depth_m=-self._tool_state()[1][:, :1].to(torch.float32),  # the edge's first point is the tip
+            ops, v, t = self._ops, self._ops.view, self.tissue
+            summary = dict(
+                tissue_removed=v(t.cut_count) + v(t.torn_count), tissue_stress_m3=v(t.stress_m3),
+                tip_depth_m=-v(self._tool_state()[1])[:, :1],  # the edge's first point is the tip
             )
+            extra.update({k: ops.tensor(ops.astype(x, ops.float32)) for k, x in summary.items()})
         return extra
 
     def edge_to_eye_distance(self) -> torch.Tensor:
@@ -535,28 +537,28 @@ class CataractIncisionEnv(BaseEnv):
     def evaluate(self) -> dict:
         if self.tissue is None:
             return dict()
-        t = self.tissue
-        # Few calls (a step on one CPU env is bound by their count). Values the env updates in place are copied,
-        # so that an info kept (say, an episode's final one) does not change when the env steps on; the wound's
-        # entries are rebuilt, not updated, when the wound changes, and the stage never changes.
-        wrong = (t.cut_count + t.torn_count).index_select(1, self._wrong_labels).any(1)
-        flags = self._flags.clone()
-        if self.stage == "low_poly":
-            complete = self._opened.clone()
-        else:
-            complete = self._opened & (self.edge_to_eye_distance() > 0)  # high poly: the blade withdrawn too
-        success = complete & ~wrong & ~flags.any(1)
-        fail = wrong | (flags & self._terminal_flags).any(1)
-        info = dict(
-            success=success, fail=fail, stage=self._stage_index,
-            target_sector=self._target.clone(), in_target_sector=self._wound_info["sector"] == self._target,
-            incision_opened=self._opened.clone(), **self._wound_info,
-            chamber_depth_mm=self._chamber_depth * 1e3, blade_angle_deg=torch.rad2deg(self._blade_angle()),
+        # Few calls: a step on one CPU env is bound by their count, so there this runs on NumPy views of the state
+        # (a NumPy call costs a fifth of a torch call), on CUDA on torch (self._ops); the entries are torch. Values
+        # the env updates in place are copied, so that an info kept (say, an episode's final one) does not change
+        # when the env steps on; the wound's entries are rebuilt, not updated, when the wound changes, and the
+        # stage never changes.
+        ops, v, t = self._ops, self._ops.view, self.tissue
+        counts = ops.stack([v(t.cut_count), v(t.torn_count), v(t.step_cut), v(t.step_torn)])  # a copy: rows contiguous
+        wrong = (counts[0] + counts[1])[:, self._wrong_labels].any(1)
+        flags = ops.copy(v(self._flags).T)  # one contiguous row per flag
+        opened = ops.copy(v(self._opened))
+        complete = opened if self.stage == "low_poly" else opened & (v(self.edge_to_eye_distance()) > 0)  # high: withdrawn too
+        target = ops.copy(v(self._target))
+        values = dict(
+            success=complete & ~wrong & ~flags.any(0), fail=wrong | flags[self._terminal_flags].any(0),
+            target_sector=target, in_target_sector=v(self._wound_info["sector"]) == target, incision_opened=opened,
+            chamber_depth_mm=v(self._chamber_depth) * 1e3, blade_angle_deg=self._blade_angle_deg(),
         )
-        info.update(zip(self._flag_keys, flags.unbind(1)))
-        counts = torch.stack([t.cut_count, t.torn_count, t.step_cut, t.step_torn]).unbind(0)  # copies, contiguous
-        info.update(zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), counts))
-        info["tissue_stress_m3"] = t.stress_m3.to(torch.float32)
+        info = {k: ops.tensor(x) for k, x in values.items()}
+        info.update(stage=self._stage_index, **self._wound_info)
+        info.update(zip(self._flag_keys, ops.tensor(flags).unbind(0)))
+        info.update(zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), ops.tensor(counts).unbind(0)))
+        info["tissue_stress_m3"] = ops.tensor(ops.astype(v(t.stress_m3), ops.float32))
         return info
 
     # ---------------------------------------------------------------------------------------------- reward
@@ -571,17 +573,18 @@ class CataractIncisionEnv(BaseEnv):
         return max(abs(p["reward_success"]), abs(p["reward_fail"]) + penalty, abs(p["reward_correct"]) + penalty, shaping + penalty)
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
-        p, t = self.reward_params, self.tissue
-        correct = t.step_cut.index_select(1, self._cornea_labels).any(1) & ~self._opened
-        centre = self.eye.cornea_center_m
-        delta_d_mm = 1e3 * ((self._tcp_before[:, :3] - centre).norm(dim=1) - (self._tool_state()[0][:, :3] - centre).norm(dim=1))
+        p, ops, v = self.reward_params, self._ops, self._ops.view  # NumPy views on the CPU, as in evaluate()
+        correct = v(self.tissue.step_cut)[:, self._cornea_labels].any(1) & ~v(self._opened)
+        tip = ops.stack([v(self._tcp_before)[:, :3], v(self._tool_state()[0])[:, :3]])  # before, after
+        distance = ops.norm(tip - v(self.eye.cornea_center_m))
+        delta_d_mm = 1e3 * (distance[0] - distance[1])
         shaping = -p["reward_time_penalty"] + p["reward_distance_per_mm"] * delta_d_mm
-        reward = torch.where(correct, p["reward_correct"], shaping)
-        reward = torch.where(info["fail"], p["reward_fail"], reward)
-        reward = torch.where(info["success"], p["reward_success"], reward)
+        reward = ops.where(correct, p["reward_correct"], shaping)
+        reward = ops.where(v(info["fail"]), p["reward_fail"], reward)
+        reward = ops.where(v(info["success"]), p["reward_success"], reward)
         if self.stage == "high_poly":
-            reward = reward - p["reward_technique_penalty"] * self._new_flags.sum(1)
-        return reward
+            reward = reward - p["reward_technique_penalty"] * v(self._new_flags).sum(1)
+        return ops.tensor(ops.astype(reward, ops.float32))
 
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return self.compute_dense_reward(obs, action, info) / self.reward_scale
@@ -594,10 +597,13 @@ class CataractIncisionEnv(BaseEnv):
         self._new_flags = torch.zeros_like(self._flags)  # raised this step (reward)
         self._opened = torch.zeros(B, dtype=torch.bool, device=dev)
         self._chamber_depth = torch.zeros(B, dtype=torch.float32, device=dev)  # deepest so far (m)
-        # Made once, not every step.
-        self._wrong_labels = torch.tensor([int(x) for x in WRONG_TISSUES[self.stage]], device=dev)
-        self._cornea_labels = torch.tensor([int(x) for x in CORNEA_LAYERS], device=dev)
-        self._terminal_flags = self.technique_rules.terminal_mask.to(dev)
+        # The arrays of evaluate() and the reward: NumPy views of the state on the CPU, torch on CUDA. Their index
+        # arrays are made once, not every step.
+        self._ops = NumpyOps if dev.type == "cpu" else TorchOps
+        index = lambda values: self._ops.view(torch.tensor([int(x) for x in values], dtype=torch.int64, device=dev))  # noqa: E731
+        self._wrong_labels = index(WRONG_TISSUES[self.stage])
+        self._cornea_labels = index(CORNEA_LAYERS)
+        self._terminal_flags = index(TECHNIQUE_FLAGS.index(f) for f in self.technique_rules.terminal_flags)
         self._stage_index = torch.full((B,), STAGES.index(self.stage), dtype=torch.int64, device=dev)
         self._flag_keys = [f"technique_{name}" for name in TECHNIQUE_FLAGS]
         # The openings' voxels (removed corneal surface voxels), collected as steps remove them: measuring the
@@ -661,15 +667,17 @@ class CataractIncisionEnv(BaseEnv):
         self._wound_info = dict(zip(names, values.unbind(0)))
         self._wound_info.update(sector=sector, half=half_of_sector(sector), perforations=w["internal_perforations"].clone())
 
-    def _blade_angle(self) -> torch.Tensor:
-        """(B,) angle (rad) between the blade's plane and the iris plane: that of its face normal to the axis."""
+    def _blade_angle_deg(self) -> torch.Tensor:
+        """(B,) angle (degrees) between the blade's plane and the iris plane: that of its face normal to the axis
+        (an array of ``self._ops``)."""
 
         def angle():
-            w, x, y, _ = self._tool_state()[0][:, 3:].unbind(-1)
-            normal_z = 1 - 2 * (x * x + y * y)  # z component of the tool's +z axis (the face normal) in the world
-            return torch.acos(torch.clamp(normal_z.abs(), max=1.0))
+            ops = self._ops
+            xy = ops.view(self._tool_state()[0])[:, 4:6]  # wxyz: x, y
+            normal_z = 1 - 2 * (xy * xy).sum(1)  # z component of the tool's +z axis (the face normal) in the world
+            return ops.rad2deg(ops.arccos(ops.clip(abs(normal_z), hi=1.0)))
 
-        return self._per_pose("blade_angle", angle)
+        return self._per_pose("blade_angle_deg", angle)
 
     def _tip_in_eye(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(B,) bool: the tip is in the cornea; (B,) m: its depth below the posterior cornea (0 unless inside it)."""
@@ -706,7 +714,7 @@ class CataractIncisionEnv(BaseEnv):
             limbus_cut=(t.cut_count + t.torn_count)[:, int(Tissue.LIMBUS)],
             opened=self._opened, withdrawn=self._opened & (self.edge_to_eye_distance() > 0), tunnel_length_m=w["tunnel_length_m"],
             external_width_m=w["external_width_m"], internal_width_m=w["internal_width_m"],
-            blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_rad=self._blade_angle(),
+            blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_deg=self._ops.tensor(self._blade_angle_deg()),
             tip_in_cornea=in_cornea, perforations=w["internal_perforations"], chamber_depth_m=self._chamber_depth,
             torn=t.torn_count.sum(1),
         )

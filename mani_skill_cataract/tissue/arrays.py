@@ -1,4 +1,5 @@
-"""The array operations of the tissue model's batched step, spelled once for two backends: torch and NumPy.
+"""Array operations spelled once for two backends, torch and NumPy: the tissue model's batched step and the
+task's per-step bookkeeping (reward, success, info) use them.
 
 A step of one environment is about a hundred small array operations. On the CPU each costs about 7 us as a torch call
 and about 1.5 us in NumPy; the CPU's default is the compiled step (:mod:`~mani_skill_cataract.tissue.kernel`), and
@@ -20,9 +21,10 @@ class TorchOps:
     """Torch on the tensors' own device."""
 
     name = "torch"
-    float64, int64 = torch.float64, torch.int64
-    cat, where, floor, sin, arccos, maximum, unique, amin, amax = (
-        torch.cat, torch.where, torch.floor, torch.sin, torch.acos, torch.maximum, torch.unique, torch.amin, torch.amax)
+    float32, float64, int64 = torch.float32, torch.float64, torch.int64
+    cat, stack, where, floor, sin, arccos, rad2deg, maximum, unique, amin, amax = (
+        torch.cat, torch.stack, torch.where, torch.floor, torch.sin, torch.acos, torch.rad2deg, torch.maximum,
+        torch.unique, torch.amin, torch.amax)
 
     @staticmethod
     def view(t: torch.Tensor) -> torch.Tensor:
@@ -33,6 +35,11 @@ class TorchOps:
     def tensor(a: torch.Tensor) -> torch.Tensor:
         """A torch tensor of this backend's array (the array itself)."""
         return a
+
+    @staticmethod
+    def copy(a: torch.Tensor) -> torch.Tensor:
+        """A C-contiguous copy (``contiguous()`` would return a transposed row vector itself, not a copy)."""
+        return a.clone(memory_format=torch.contiguous_format)
 
     @staticmethod
     def astype(a: torch.Tensor, dtype) -> torch.Tensor:
@@ -71,9 +78,14 @@ class NumpyOps:
     """NumPy on views of CPU tensors."""
 
     name = "numpy"
-    float64, int64 = np.float64, np.int64
-    cat, where, floor, sin, arccos, maximum, amin, amax = (
-        np.concatenate, np.where, np.floor, np.sin, np.arccos, np.maximum, np.amin, np.amax)
+    float32, float64, int64 = np.float32, np.float64, np.int64
+    cat, stack, where, floor, sin, arccos, rad2deg, maximum, amin, amax = (
+        np.concatenate, np.stack, np.where, np.floor, np.sin, np.arccos, np.rad2deg, np.maximum, np.amin, np.amax)
+
+    @staticmethod
+    def copy(a: np.ndarray) -> np.ndarray:
+        """A C-contiguous copy (``np.ascontiguousarray`` would return a transposed row vector itself)."""
+        return a.copy(order="C")
 
     @staticmethod
     def unique(a: np.ndarray) -> np.ndarray:

@@ -68,20 +68,19 @@ def _find(keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0
 
 
 @numba.njit(cache=True, nogil=True)
-def step(pose_before_in, pose_after_in, h, edge, lead_x, lead_y, corners, blunt, blunt_volume, edge_reach, box_lo, box_hi,
+def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt_volume, edge_reach, box_lo, box_hi,
          origin, shape, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, run_label, search_steps, last_run,
          bits_per_env, bit_masks, removed, cut_count, torn_count, step_cut, step_torn, stress, tear_threshold,
          clear_step):
     """One control step of ``B`` environments, in place on the state arrays.
 
-    Poses are (B, 7) p + wxyz q of the blade tip (float32 or float64: the step is in float64); ``edge`` (K, 3), ``corners`` (3, 3) and ``blunt`` (M, 3) tool-frame
+    Poses are (B, 7) float64 C-contiguous p + wxyz q of the blade tip; ``edge`` (K, 3), ``corners`` (3, 3) and ``blunt`` (M, 3) tool-frame
     samples; ``removed`` the flat bit words of all envs; counts and ``stress`` (B, labels). ``clear_step``: zero the
     step counts and stress first (the last step wrote them; a step nowhere near writes none).
 
     Returns (-1, empty) when the blade is nowhere near the grid (nothing is written), else (0, bits) with the bits
     (``env * bits_per_env + id``) the step removed: the cut ones, then the torn ones, each sorted.
     """
-    pose_before, pose_after = pose_before_in.astype(np.float64), pose_after_in.astype(np.float64)
     n_env, n_edge, n_blunt = pose_before.shape[0], edge.shape[0], blunt.shape[0]
     nz = shape[2]
     if clear_step:

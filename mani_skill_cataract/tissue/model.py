@@ -240,7 +240,9 @@ class TissueModel:
         """Advance the cut state by one control step; poses are (B, 7) world p + wxyz q of the blade tip."""
         if self.backend != "numba":
             return self._step_batched(pose_before, pose_after)
-        written, bits = kernel.step(pose_before.numpy(), pose_after.numpy(), *self._kernel_args, self._step_written)
+        # One dtype and layout: each other one would be compiled (~10 s) on its first use.
+        view = lambda pose: np.ascontiguousarray(pose.numpy(), dtype=np.float64)  # noqa: E731
+        written, bits = kernel.step(view(pose_before), view(pose_after), *self._kernel_args, self._step_written)
         self._step_written, self._step_removed = written == 0, [bits]
 
     @single_threaded_on_cpu
