@@ -13,6 +13,7 @@ from mani_skill_cataract.anatomy import Tissue
 from mani_skill_cataract.envs.cataract_incision import DEFAULT_REWARD
 from mani_skill_cataract.sectors import NO_SECTOR, SECTOR_NAMES, SectorLayout, check_sector, check_sectors, half_of_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, WIDTH_ALLOWANCE_VOXELS, TechniqueRules
+from mani_skill_cataract.tissue.arrays import NumpyOps, TorchOps
 
 
 # ------------------------------------------------------------------------------------------------ sectors
@@ -207,6 +208,29 @@ def test_an_info_kept_does_not_change_as_the_env_steps_on():
             if key != "elapsed_steps":  # ManiSkill's own entry: its step counter itself on the CPU sim
                 assert torch.equal(value, snapshot[key]), key
     env.close()
+
+
+def test_the_task_gives_the_same_rewards_and_info_on_numpy_and_on_torch():
+    """On the CPU evaluate(), the reward and the state summary run on NumPy views of the state, on CUDA on torch:
+    driven alike, both give the same."""
+    envs = [make("high_poly", reward_technique_penalty=3.0, technique_rules=dict(max_chamber_depth_mm=0.3)) for _ in range(2)]
+    envs[1].unwrapped._use_task_ops(TorchOps)
+    runs = [straight_cut(env, tilt_up_deg=5.0, withdraw=False) for env in envs]
+    assert len(runs[0]) == len(runs[1]) > 10 and runs[0][-1][1]  # ends on a terminal flag
+    assert envs[0].unwrapped._ops is NumpyOps and envs[1].unwrapped._ops is TorchOps  # (resets keep them)
+    for (r_np, done_np, info_np), (r_torch, done_torch, info_torch) in zip(*runs):
+        assert r_np == pytest.approx(r_torch, rel=1e-6, abs=1e-6) and done_np == done_torch
+        assert info_np.keys() == info_torch.keys()
+        for key, value in info_np.items():
+            other = info_torch[key]
+            assert value.dtype == other.dtype and value.shape == other.shape, key
+            same = torch.allclose(value, other, rtol=1e-6, atol=1e-6) if value.is_floating_point() else torch.equal(value, other)
+            assert same, key
+    assert any(bool(info["technique_blade_angle"][0]) for _, _, info in runs[0])
+    obs = [env.unwrapped.get_obs() for env in envs]
+    assert torch.allclose(obs[0], obs[1], rtol=1e-6, atol=1e-7)
+    for env in envs:
+        env.close()
 
 
 def test_high_poly_rules_deny_success_and_punish_once():

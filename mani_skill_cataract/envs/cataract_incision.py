@@ -597,13 +597,7 @@ class CataractIncisionEnv(BaseEnv):
         self._new_flags = torch.zeros_like(self._flags)  # raised this step (reward)
         self._opened = torch.zeros(B, dtype=torch.bool, device=dev)
         self._chamber_depth = torch.zeros(B, dtype=torch.float32, device=dev)  # deepest so far (m)
-        # The arrays of evaluate() and the reward: NumPy views of the state on the CPU, torch on CUDA. Their index
-        # arrays are made once, not every step.
-        self._ops = NumpyOps if dev.type == "cpu" else TorchOps
-        index = lambda values: self._ops.view(torch.tensor([int(x) for x in values], dtype=torch.int64, device=dev))  # noqa: E731
-        self._wrong_labels = index(WRONG_TISSUES[self.stage])
-        self._cornea_labels = index(CORNEA_LAYERS)
-        self._terminal_flags = index(TECHNIQUE_FLAGS.index(f) for f in self.technique_rules.terminal_flags)
+        self._use_task_ops(NumpyOps if dev.type == "cpu" else TorchOps)
         self._stage_index = torch.full((B,), STAGES.index(self.stage), dtype=torch.int64, device=dev)
         self._flag_keys = [f"technique_{name}" for name in TECHNIQUE_FLAGS]
         # The openings' voxels (removed corneal surface voxels), collected as steps remove them: measuring the
@@ -614,6 +608,15 @@ class CataractIncisionEnv(BaseEnv):
         self._wound = measure_openings(self.tissue.grid, empty, B)
         self._centres = {name: self._wound[f"{name}_center_m"].double() for name in OPENINGS}  # the tunnel's ends
         self._refresh_wound_info()
+
+    def _use_task_ops(self, ops) -> None:
+        """The arrays of evaluate(), the reward and the state summary: NumPy views of the state on the CPU, torch
+        on CUDA (a test runs both on the CPU). Their index arrays are made once, not every step."""
+        self._ops = ops
+        index = lambda values: ops.view(torch.tensor([int(x) for x in values], dtype=torch.int64, device=self.device))  # noqa: E731
+        self._wrong_labels = index(WRONG_TISSUES[self.stage])
+        self._cornea_labels = index(CORNEA_LAYERS)
+        self._terminal_flags = index(TECHNIQUE_FLAGS.index(f) for f in self.technique_rules.terminal_flags)
 
     def _forget_wound(self, envs: torch.Tensor) -> None:
         """Drop the collected opening voxels of ``envs`` (reset, or about to be restored)."""
