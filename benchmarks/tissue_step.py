@@ -43,7 +43,7 @@ import torch
 import mani_skill_cataract  # noqa: F401  (registers the task)
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.paths import cache_dir
-from mani_skill_cataract.tissue.arrays import BACKENDS
+from mani_skill_cataract.arrays import BACKENDS
 from mani_skill_cataract.tissue.model import TissueModel
 from mani_skill_cataract.tissue.store import grid_for_eye
 

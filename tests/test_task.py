@@ -13,7 +13,7 @@ from mani_skill_cataract.anatomy import Tissue
 from mani_skill_cataract.envs.cataract_incision import DEFAULT_REWARD
 from mani_skill_cataract.sectors import NO_SECTOR, SECTOR_NAMES, SectorLayout, check_sector, check_sectors, half_of_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, WIDTH_ALLOWANCE_VOXELS, TechniqueRules
-from mani_skill_cataract.tissue.arrays import NumpyOps, TorchOps
+from mani_skill_cataract.arrays import NumpyOps, TorchOps
 
 
 # ------------------------------------------------------------------------------------------------ sectors

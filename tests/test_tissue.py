@@ -12,7 +12,7 @@ from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
 from mani_skill_cataract.rotations import rotation_vector_to_quaternion
 from mani_skill_cataract.tissue.grid import STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
-from mani_skill_cataract.tissue.arrays import BACKENDS, resolve_backend
+from mani_skill_cataract.arrays import BACKENDS, resolve_backend
 from mani_skill_cataract.tissue.model import TissueModel
 
 MM = 1e-3

@@ -7,6 +7,7 @@ from typing import Sequence
 
 import torch
 
+from mani_skill_cataract.arrays import TorchOps
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
@@ -51,24 +52,33 @@ class Eye:
         u = torch.linspace(0.0, 1.0, PROFILE_SAMPLES, dtype=self.geometry.R_g.dtype, device=self.geometry.device)
         return self.geometry.cornea_posterior_z(self.geometry.r_l[:, None] * u)
 
-    def cornea_posterior_z_m(self, r_m: torch.Tensor) -> torch.Tensor:
-        """(B,) z of the posterior corneal surface at radii ``r_m`` (B,), clamped to [0, r_l].
+    def cornea_posterior_z_m(self, r_m, ops=TorchOps):
+        """(B,) z of the posterior corneal surface at radii ``r_m`` (B,), clamped to [0, r_l]; ``ops``: the arrays'
+        backend (:mod:`~mani_skill_cataract.arrays`; NumPy views of the eye's tensors for NumPy arrays).
 
         Interpolated in a per-eye table: the exact solve (:meth:`EyeGeometry.cornea_posterior_z`) bisects, too slow
         for every step.
         """
-        table = self._posterior_table
-        x = torch.clamp(r_m.to(table.dtype) / self.geometry.r_l, 0.0, 1.0) * (PROFILE_SAMPLES - 1)
-        i = torch.clamp(torch.floor(x).long(), max=PROFILE_SAMPLES - 2)
+        table, v = self._posterior_table, ops.view
+        x = ops.clip(ops.astype(r_m, ops.float64) / v(self.geometry.r_l), 0.0, 1.0) * (PROFILE_SAMPLES - 1)
+        i = ops.clip(ops.astype(ops.floor(x), ops.int64), hi=PROFILE_SAMPLES - 2)
         f = x - i
-        rows = torch.arange(len(table), device=table.device)
-        return table[rows, i] * (1 - f) + table[rows, i + 1] * f
+        flat = v(table).reshape(-1)
+        row0 = v(self._row_starts)  # i's index into the flat table
+        return ops.take(flat, row0 + i) * (1 - f) + ops.take(flat, row0 + i + 1) * f
 
-    def cornea_anterior_z_m(self, r_m: torch.Tensor) -> torch.Tensor:
-        """z of the anterior corneal sphere at radii ``r_m`` (B, ...) (inside the limbus: the corneal surface)."""
-        g = self.geometry
-        r = r_m.to(g.R_a.dtype)
-        return g._b(g.z_ca, r) + torch.sqrt(torch.clamp(g._b(g.R_a, r) ** 2 - r**2, min=0.0))
+    @cached_property
+    def _row_starts(self) -> torch.Tensor:
+        """(B,) int64: where each eye's row of the posterior table starts in the flat table."""
+        return torch.arange(self.geometry.batch_size, device=self.geometry.device) * PROFILE_SAMPLES
+
+    def cornea_anterior_z_m(self, r_m, ops=TorchOps):
+        """z of the anterior corneal sphere at radii ``r_m`` (B, ...) (inside the limbus: the corneal surface);
+        ``ops`` as for :meth:`cornea_posterior_z_m`."""
+        g, v = self.geometry, ops.view
+        r = ops.astype(r_m, ops.float64)
+        b = lambda x: v(x).reshape((-1,) + (1,) * (r.ndim - 1))  # noqa: E731  (the eye's (B,) against (B, ...) radii)
+        return b(g.z_ca) + ops.sqrt(ops.clip(b(g.R_a) ** 2 - r**2, lo=0.0))
 
     @cached_property
     def cornea_center_m(self) -> torch.Tensor:

@@ -93,7 +93,7 @@ from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
-from mani_skill_cataract.tissue.arrays import NumpyOps, TorchOps
+from mani_skill_cataract.arrays import NumpyOps, TorchOps
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
 from mani_skill_cataract.tissue.wound import OPENINGS, measure_opening, measure_openings, surface_voxels, tunnel_length, wound_geometry
@@ -682,47 +682,53 @@ class CataractIncisionEnv(BaseEnv):
 
         return self._per_pose("blade_angle_deg", angle)
 
-    def _tip_in_eye(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B,) bool: the tip is in the cornea; (B,) m: its depth below the posterior cornea (0 unless inside it)."""
+    def _tip_in_eye(self):
+        """(B,) bool: the tip is in the cornea; (B,) float32 m: its depth below the posterior cornea (0 unless
+        inside it). Arrays of ``self._ops``."""
+        ops, v = self._ops, self._ops.view
         raw, distance = self._tool_state()
-        p = raw[:, :3]
-        r = p[:, :2].norm(dim=1)
-        z = p[:, 2].to(torch.float64)
-        under = r < self.eye.limbus_radius_m
-        posterior = self.eye.cornea_posterior_z_m(r)
-        in_cornea = under & (z <= self.eye.cornea_anterior_z_m(r)) & (z >= posterior)
-        in_chamber = under & (z < posterior) & (distance[:, 0] < 0)  # the edge's first point is the tip
-        return in_cornea, torch.where(in_chamber, posterior - z, torch.zeros_like(z)).to(torch.float32)
+        p = v(raw)[:, :3]
+        r = ops.norm(p[:, :2])
+        z = ops.astype(p[:, 2], ops.float64)
+        under = r < v(self.eye.limbus_radius_m)
+        posterior = self.eye.cornea_posterior_z_m(r, ops)
+        in_cornea = under & (z <= self.eye.cornea_anterior_z_m(r, ops)) & (z >= posterior)
+        in_chamber = under & (z < posterior) & (v(distance)[:, 0] < 0)  # the edge's first point is the tip
+        return in_cornea, ops.astype(ops.where(in_chamber, posterior - z, 0.0), ops.float32)
 
     def _update_incision(self, env: torch.Tensor, ids: torch.Tensor) -> None:
         """After the tissue step, which removed voxels ``(env, ids)``: re-measure changed wounds, latch the
-        opening, check the technique rules."""
-        t = self.tissue
+        opening, check the technique rules. On NumPy views of the state on the CPU (see :meth:`evaluate`), the
+        wound's measures excepted."""
+        t, ops, v = self.tissue, self._ops, self._ops.view
+        opened, new_flags = v(self._opened), v(self._new_flags)  # updated in place, through the views
         if ids.numel():
             self._measure_wound(self._add_wound(env, ids))
-        elif not self.gpu_sim_enabled and not bool(self._opened.any()) and bool((self._tool_state()[1] > 0).all()):
+        elif not self.gpu_sim_enabled and not opened.any() and (v(self._tool_state()[1]) > 0).all():
             # Nothing removed and the whole edge outside the eye before any opening: no measure or rule can change.
             # (A host sync, so on the CPU only; the GPU batch is checked in full every step.)
-            self._new_flags.zero_()
+            new_flags[...] = False
             return
-        w = self._wound
+        w = {k: v(x) for k, x in self._wound.items()}
         width = self.agent.blade.width_m
-        self._opened |= w["internal_width_m"] >= OPENED_WIDTH_FRACTION * width
+        opened |= w["internal_width_m"] >= OPENED_WIDTH_FRACTION * width
         in_cornea, depth = self._tip_in_eye()
-        self._chamber_depth = torch.maximum(self._chamber_depth, depth)
+        chamber_depth = v(self._chamber_depth)
+        chamber_depth[...] = ops.maximum(chamber_depth, depth)
         if self.stage == "low_poly":
             return  # lenient: no technique rules
+        limbus = int(Tissue.LIMBUS)
         now = self.technique_rules.violations(
-            entry_inside_limbus_m=self._entry_inside_limbus,
-            limbus_cut=(t.cut_count + t.torn_count)[:, int(Tissue.LIMBUS)],
-            opened=self._opened, withdrawn=self._opened & (self.edge_to_eye_distance() > 0), tunnel_length_m=w["tunnel_length_m"],
+            entry_inside_limbus_m=v(self._entry_inside_limbus), limbus_cut=v(t.cut_count)[:, limbus] + v(t.torn_count)[:, limbus],
+            opened=opened, withdrawn=opened & (v(self.edge_to_eye_distance()) > 0), tunnel_length_m=w["tunnel_length_m"],
             external_width_m=w["external_width_m"], internal_width_m=w["internal_width_m"],
-            blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_deg=self._ops.tensor(self._blade_angle_deg()),
-            tip_in_cornea=in_cornea, perforations=w["internal_perforations"], chamber_depth_m=self._chamber_depth,
-            torn=t.torn_count.sum(1),
+            blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_deg=self._blade_angle_deg(),
+            tip_in_cornea=in_cornea, perforations=w["internal_perforations"], chamber_depth_m=chamber_depth,
+            torn=v(t.torn_count).sum(1), ops=ops,
         )
-        self._new_flags = now & ~self._flags
-        self._flags |= now
+        flags = v(self._flags)
+        new_flags[...] = now & ~flags
+        flags |= now
 
     # ---------------------------------------------------------------------------------------------- tissue
     def wound_geometry(self) -> dict[str, torch.Tensor]:

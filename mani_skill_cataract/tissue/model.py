@@ -16,7 +16,7 @@ Per environment the state is one bit per stored voxel (removed or not) plus cumu
 
 Removed voxels no longer resist the blade. The state is batched torch on the env's device. On the CPU the step
 is compiled (:mod:`~mani_skill_cataract.tissue.kernel`), since array calls' per-call cost would dominate; on CUDA it
-runs batched in torch (:mod:`~mani_skill_cataract.tissue.arrays`).
+runs batched in torch (:mod:`~mani_skill_cataract.arrays`).
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy.tissue import Tissue
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 from mani_skill_cataract.tissue import kernel
-from mani_skill_cataract.tissue.arrays import NumpyOps, ops_for, resolve_backend
+from mani_skill_cataract.arrays import NumpyOps, ops_for, resolve_backend
 from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
 
 NUM_LABELS = len(Tissue)
@@ -119,7 +119,7 @@ class TissueModel:
     """Cut state of ``num_envs`` environments sharing one voxel grid.
 
     The state is torch tensors on ``device`` (``removed``, the counts, ``stress_m3``); :meth:`step` runs on
-    ``backend`` (:data:`~mani_skill_cataract.tissue.arrays.BACKENDS`): by default compiled on the CPU (``"numba"``),
+    ``backend`` (:data:`~mani_skill_cataract.arrays.BACKENDS`): by default compiled on the CPU (``"numba"``),
     batched torch elsewhere; ``"numpy"`` is the batched step on NumPy views on the CPU. All give the same cuts.
     """
 
@@ -247,7 +247,7 @@ class TissueModel:
 
     @single_threaded_on_cpu
     def _step_batched(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
-        """The step as batched array operations of ``self.ops`` (see :mod:`~mani_skill_cataract.tissue.arrays`)."""
+        """The step as batched array operations of ``self.ops`` (see :mod:`~mani_skill_cataract.arrays`)."""
         # Few ops: a step is bound by its count of array calls (and at fine voxels by the sweep's points). The
         # arithmetic on each point is that of the plain per-point formulas to the bit, so that batching and
         # skipping repeated voxels do not change which voxels are cut or torn.

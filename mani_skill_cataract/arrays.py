@@ -22,9 +22,9 @@ class TorchOps:
 
     name = "torch"
     float32, float64, int64 = torch.float32, torch.float64, torch.int64
-    cat, stack, where, floor, sin, arccos, rad2deg, maximum, unique, amin, amax = (
-        torch.cat, torch.stack, torch.where, torch.floor, torch.sin, torch.acos, torch.rad2deg, torch.maximum,
-        torch.unique, torch.amin, torch.amax)
+    cat, stack, where, floor, sqrt, sin, arccos, rad2deg, maximum, unique, amin, amax = (
+        torch.cat, torch.stack, torch.where, torch.floor, torch.sqrt, torch.sin, torch.acos, torch.rad2deg,
+        torch.maximum, torch.unique, torch.amin, torch.amax)
 
     @staticmethod
     def view(t: torch.Tensor) -> torch.Tensor:
@@ -79,8 +79,9 @@ class NumpyOps:
 
     name = "numpy"
     float32, float64, int64 = np.float32, np.float64, np.int64
-    cat, stack, where, floor, sin, arccos, rad2deg, maximum, amin, amax = (
-        np.concatenate, np.stack, np.where, np.floor, np.sin, np.arccos, np.rad2deg, np.maximum, np.amin, np.amax)
+    cat, stack, where, floor, sqrt, sin, arccos, rad2deg, maximum, amin, amax = (
+        np.concatenate, np.stack, np.where, np.floor, np.sqrt, np.sin, np.arccos, np.rad2deg, np.maximum, np.amin,
+        np.amax)
 
     @staticmethod
     def copy(a: np.ndarray) -> np.ndarray:
