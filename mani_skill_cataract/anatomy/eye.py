@@ -60,9 +60,9 @@ class Eye:
         for every step.
         """
         table, v = self._posterior_table, ops.view
-        x = ops.clip(ops.astype(r_m, ops.float64) / v(self.geometry.r_l), 0.0, 1.0) * (PROFILE_SAMPLES - 1)
+        x = ops.clip(ops.astype(r_m, v(table).dtype) / v(self.geometry.r_l), 0.0, 1.0) * (PROFILE_SAMPLES - 1)
         i = ops.clip(ops.astype(ops.floor(x), ops.int64), hi=PROFILE_SAMPLES - 2)
-        f = x - i
+        f = x - ops.astype(i, x.dtype)  # (NumPy would make float32 - int64 float64; torch keeps float32)
         flat = v(table).reshape(-1)
         row0 = v(self._row_starts)  # i's index into the flat table
         return ops.take(flat, row0 + i) * (1 - f) + ops.take(flat, row0 + i + 1) * f
@@ -76,7 +76,7 @@ class Eye:
         """z of the anterior corneal sphere at radii ``r_m`` (B, ...) (inside the limbus: the corneal surface);
         ``ops`` as for :meth:`cornea_posterior_z_m`."""
         g, v = self.geometry, ops.view
-        r = ops.astype(r_m, ops.float64)
+        r = ops.astype(r_m, v(g.R_a).dtype)  # in the eye's dtype
         b = lambda x: v(x).reshape((-1,) + (1,) * (r.ndim - 1))  # noqa: E731  (the eye's (B,) against (B, ...) radii)
         return b(g.z_ca) + ops.sqrt(ops.clip(b(g.R_a) ** 2 - r**2, lo=0.0))
 

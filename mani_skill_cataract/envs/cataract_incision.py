@@ -583,7 +583,7 @@ class CataractIncisionEnv(BaseEnv):
         reward = ops.where(v(info["fail"]), p["reward_fail"], reward)
         reward = ops.where(v(info["success"]), p["reward_success"], reward)
         if self.stage == "high_poly":
-            reward = reward - p["reward_technique_penalty"] * v(self._new_flags).sum(1)
+            reward = reward - p["reward_technique_penalty"] * ops.astype(v(self._new_flags).sum(1), ops.float32)
         return ops.tensor(ops.astype(reward, ops.float32))
 
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):

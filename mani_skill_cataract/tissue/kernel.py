@@ -8,7 +8,12 @@ are). The batched step stays the one for CUDA, where thousands of environments f
 through the same cuts and tears.
 
 Compiled once per machine: numba caches the machine code next to this file (or in ``NUMBA_CACHE_DIR``), so only
-the first process that steps a model pays the compilation (a few seconds).
+the first process that steps a model pays the compilation (about 10 s).
+
+The arithmetic is that of the batched step, but not bit for bit: this calls the C library's ``acos`` and ``sin``,
+NumPy and torch their own vectorised ones, which differ in the last bit for some inputs. So a point within
+rounding of a voxel's face, or a reach within rounding of a substep's length, may fall the other way; the tests'
+walks of cuts, turns and tears come out identical.
 """
 from __future__ import annotations
 
@@ -78,7 +83,8 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
     samples; ``removed`` the flat bit words of all envs; counts and ``stress`` (B, labels). ``clear_step``: zero the
     step counts and stress first (the last step wrote them; a step nowhere near writes none).
 
-    Returns (-1, empty) when the blade is nowhere near the grid (nothing is written), else (0, bits) with the bits
+    Returns (-1, empty) when the blade is nowhere near the grid (nothing is written but that clearing), else (0, bits)
+    with the bits
     (``env * bits_per_env + id``) the step removed: the cut ones, then the torn ones, each sorted.
     """
     n_env, n_edge, n_blunt = pose_before.shape[0], edge.shape[0], blunt.shape[0]
@@ -120,8 +126,8 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
 
     substeps = max(1, int(math.ceil(reach / (h / 2))))
     fractions = np.empty(substeps + 1)
-    for s in range(substeps + 1):  # as torch.linspace(0, 1, substeps + 1)
-        fractions[s] = s / substeps if s < (substeps + 1) // 2 else 1.0 - (substeps - s) / substeps
+    for s in range(substeps + 1):  # as the batched step's, s / substeps
+        fractions[s] = s / substeps
     cut_bits, torn_bits = np.empty(n_env * substeps * n_edge, np.int64), np.empty(n_env * n_blunt, np.int64)
     n_cut = n_torn = 0
     prev, cur = np.empty((n_edge, 3)), np.empty((n_edge, 3))

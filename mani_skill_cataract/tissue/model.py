@@ -120,7 +120,8 @@ class TissueModel:
 
     The state is torch tensors on ``device`` (``removed``, the counts, ``stress_m3``); :meth:`step` runs on
     ``backend`` (:data:`~mani_skill_cataract.arrays.BACKENDS`): by default compiled on the CPU (``"numba"``),
-    batched torch elsewhere; ``"numpy"`` is the batched step on NumPy views on the CPU. All give the same cuts.
+    batched torch elsewhere; ``"numpy"`` is the batched step on NumPy views on the CPU. All give the same cuts up to
+    rounding (see :mod:`~mani_skill_cataract.tissue.kernel`).
     """
 
     def __init__(self, grid: VoxelGrid, blade: BladeGeometry, num_envs: int, device: torch.device | str = "cpu",
@@ -275,7 +276,8 @@ class TissueModel:
         self._step_written = True
         substeps = max(1, int(math.ceil(reach / (h / 2))))
         if substeps not in self._fractions:
-            t = torch.linspace(0.0, 1.0, substeps + 1, dtype=torch.float64, device=self.device)
+            # s / substeps, divided (as the compiled step does; linspace rounds some differently)
+            t = torch.arange(substeps + 1, dtype=torch.float64, device=self.device) / substeps
             self._fractions[substeps] = (ops.view(t[None, :, None, None]), ops.view(torch.stack([1 - t, t])[None, :, :, None]))
         t, weights = self._fractions[substeps]
         rot = quat_to_matrices(slerp(ops, q, dot, half_turn, weights, a["flip"]), a["quat_coef"], a["eye"])  # (B, S+1, 2, 3, 3)
