@@ -22,9 +22,10 @@ class TorchOps:
 
     name = "torch"
     float32, float64, int64 = torch.float32, torch.float64, torch.int64
-    cat, stack, where, floor, sqrt, sin, arccos, rad2deg, maximum, unique, amin, amax = (
-        torch.cat, torch.stack, torch.where, torch.floor, torch.sqrt, torch.sin, torch.acos, torch.rad2deg,
-        torch.maximum, torch.unique, torch.amin, torch.amax)
+    cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, unique, amin, amax = (
+        torch.cat, torch.stack, torch.where, torch.floor, torch.sqrt, torch.sin, torch.acos, torch.atan2, torch.rad2deg,
+        torch.remainder, torch.maximum, torch.unique, torch.amin, torch.amax)
+    bincount, isin, isnan, nan_to_num, eigh = torch.bincount, torch.isin, torch.isnan, torch.nan_to_num, torch.linalg.eigh
 
     @staticmethod
     def view(t: torch.Tensor) -> torch.Tensor:
@@ -40,6 +41,36 @@ class TorchOps:
     def copy(a: torch.Tensor) -> torch.Tensor:
         """A C-contiguous copy (``contiguous()`` would return a transposed row vector itself, not a copy)."""
         return a.clone(memory_format=torch.contiguous_format)
+
+    @staticmethod
+    def to_numpy(a: torch.Tensor) -> np.ndarray:
+        return a.cpu().numpy()
+
+    @staticmethod
+    def zeros(shape, dtype, like: torch.Tensor) -> torch.Tensor:
+        """Zeros of ``shape`` and ``dtype`` on the device of ``like``."""
+        return torch.zeros(shape, dtype=dtype, device=like.device)
+
+    @staticmethod
+    def eye(n: int, dtype, like: torch.Tensor) -> torch.Tensor:
+        return torch.eye(n, dtype=dtype, device=like.device)
+
+    @staticmethod
+    def searchsorted(a: torch.Tensor, v: torch.Tensor, right: bool = False) -> torch.Tensor:
+        return torch.searchsorted(a, v, right=right)
+
+    @staticmethod
+    def argsort_stable(a: torch.Tensor) -> torch.Tensor:
+        return torch.argsort(a, stable=True)
+
+    @staticmethod
+    def index_max(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor) -> None:
+        """``out[idx] = max(out[idx], values)`` in place, over repeated indices too."""
+        out.scatter_reduce_(0, idx, values, "amax")
+
+    @staticmethod
+    def index_min(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor) -> None:
+        out.scatter_reduce_(0, idx, values, "amin")
 
     @staticmethod
     def astype(a: torch.Tensor, dtype) -> torch.Tensor:
@@ -79,9 +110,35 @@ class NumpyOps:
 
     name = "numpy"
     float32, float64, int64 = np.float32, np.float64, np.int64
-    cat, stack, where, floor, sqrt, sin, arccos, rad2deg, maximum, amin, amax = (
-        np.concatenate, np.stack, np.where, np.floor, np.sqrt, np.sin, np.arccos, np.rad2deg, np.maximum, np.amin,
-        np.amax)
+    cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, amin, amax = (
+        np.concatenate, np.stack, np.where, np.floor, np.sqrt, np.sin, np.arccos, np.arctan2, np.rad2deg, np.remainder,
+        np.maximum, np.amin, np.amax)
+    isin, isnan, nan_to_num, eigh = np.isin, np.isnan, np.nan_to_num, np.linalg.eigh
+    index_max, index_min = staticmethod(np.maximum.at), staticmethod(np.minimum.at)
+
+    @staticmethod
+    def bincount(a: np.ndarray, minlength: int = 0) -> np.ndarray:
+        return np.bincount(a, minlength=minlength)
+
+    @staticmethod
+    def to_numpy(a: np.ndarray) -> np.ndarray:
+        return a
+
+    @staticmethod
+    def zeros(shape, dtype, like: np.ndarray) -> np.ndarray:
+        return np.zeros(shape, dtype)
+
+    @staticmethod
+    def eye(n: int, dtype, like: np.ndarray) -> np.ndarray:
+        return np.eye(n, dtype=dtype)
+
+    @staticmethod
+    def searchsorted(a: np.ndarray, v: np.ndarray, right: bool = False) -> np.ndarray:
+        return np.searchsorted(a, v, side="right" if right else "left")
+
+    @staticmethod
+    def argsort_stable(a: np.ndarray) -> np.ndarray:
+        return np.argsort(a, kind="stable")
 
     @staticmethod
     def copy(a: np.ndarray) -> np.ndarray:
@@ -92,7 +149,7 @@ class NumpyOps:
     def unique(a: np.ndarray) -> np.ndarray:
         """Sorted distinct values (np.unique's hashing costs more than a sort on the few hundred values here)."""
         a = np.sort(a)
-        return a[np.concatenate(([True], a[1:] != a[:-1]))]
+        return a[np.concatenate((a[:1] == a[:1], a[1:] != a[:-1]))]  # (the first, if any, and each change)
 
     @staticmethod
     def view(t: torch.Tensor) -> np.ndarray:
@@ -139,6 +196,11 @@ def resolve_backend(device: torch.device, backend: str | None = None) -> str:
     if backend != "torch" and device.type != "cpu":
         raise ValueError(f"backend={backend!r} needs tensors on the CPU, not on {device}; use backend='torch' or None")
     return backend
+
+
+def ops_of(a):
+    """The operations of an array's kind: NumPy for NumPy arrays, torch for tensors."""
+    return NumpyOps if isinstance(a, np.ndarray) else TorchOps
 
 
 def ops_for(backend: str):

@@ -601,74 +601,91 @@ class CataractIncisionEnv(BaseEnv):
         self._stage_index = torch.full((B,), STAGES.index(self.stage), dtype=torch.int64, device=dev)
         self._flag_keys = [f"technique_{name}" for name in TECHNIQUE_FLAGS]
         # The openings' voxels (removed corneal surface voxels), collected as steps remove them: measuring the
-        # wound then never revisits the whole cut.
+        # wound then never revisits the whole cut. Arrays of self._ops; the measures are torch (written through
+        # views on the CPU).
         none = torch.zeros(0, dtype=torch.int64, device=dev)
         empty = surface_voxels(self.tissue, none, none)
-        self._surface = dict(empty)
+        self._surface = {name: tuple(self._array(x) for x in pair) for name, pair in empty.items()}
         self._wound = measure_openings(self.tissue.grid, empty, B)
         self._centres = {name: self._wound[f"{name}_center_m"].double() for name in OPENINGS}  # the tunnel's ends
         self._refresh_wound_info()
 
     def _use_task_ops(self, ops) -> None:
-        """The arrays of evaluate(), the reward and the state summary: NumPy views of the state on the CPU, torch
-        on CUDA (a test runs both on the CPU). Their index arrays are made once, not every step."""
+        """The arrays of the per-step bookkeeping (info, reward, rules, the wound's measures): NumPy views of the
+        state on the CPU, torch on CUDA (a test runs both on the CPU). Index arrays are made once, not every step."""
         self._ops = ops
         index = lambda values: ops.view(torch.tensor([int(x) for x in values], dtype=torch.int64, device=self.device))  # noqa: E731
         self._wrong_labels = index(WRONG_TISSUES[self.stage])
         self._cornea_labels = index(CORNEA_LAYERS)
         self._terminal_flags = index(TECHNIQUE_FLAGS.index(f) for f in self.technique_rules.terminal_flags)
+        if hasattr(self, "_surface"):
+            self._surface = {name: tuple(self._array(x) for x in pair) for name, pair in self._surface.items()}
+
+    def _array(self, x):
+        """``x`` (a torch tensor, a NumPy array or a sequence of ints) as an array of ``self._ops``."""
+        if isinstance(x, np.ndarray):
+            return x if self._ops is NumpyOps else torch.from_numpy(x).to(self.device)
+        return self._ops.view(torch.as_tensor(x, device=self.device))
 
     def _forget_wound(self, envs: torch.Tensor) -> None:
         """Drop the collected opening voxels of ``envs`` (reset, or about to be restored)."""
+        envs = self._array(envs)
         for name, (env, ijk) in self._surface.items():
-            keep = ~torch.isin(env, envs)
+            keep = ~self._ops.isin(env, envs)
             self._surface[name] = (env[keep], ijk[keep])
 
-    def _add_wound(self, env: torch.Tensor, ids: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _add_wound(self, env: torch.Tensor, ids: torch.Tensor) -> dict:
         """Collect the opening voxels among removed voxels (env, ids); returns, per opening, the envs it grew in."""
-        new = surface_voxels(self.tissue, env, ids)
+        new = surface_voxels(self.tissue, self._array(env), self._array(ids))
         for name, (e, ijk) in new.items():
             old_e, old_ijk = self._surface[name]
-            self._surface[name] = (torch.cat([old_e, e]), torch.cat([old_ijk, ijk]))
+            self._surface[name] = (self._ops.cat([old_e, e]), self._ops.cat([old_ijk, ijk]))
         return {name: e for name, (e, _) in new.items()}
 
-    def _measure_wound(self, grown: dict[str, torch.Tensor]) -> None:
+    def _measure_wound(self, grown: dict) -> None:
         """Re-measure the openings that changed (opening name -> env indices, repeats allowed) from their voxels;
         the others keep their values. Only the changed ones: the internal opening's perforation count is the
         dearest measure, and the external opening grows for many steps before the chamber is reached."""
+        ops, v = self._ops, self._ops.view
         changed = []
         for name, envs in grown.items():
-            envs = torch.unique(torch.as_tensor(envs, dtype=torch.int64, device=self.device))
-            if not envs.numel():
+            envs = ops.unique(ops.astype(self._array(envs), ops.int64))
+            if not len(envs):
                 continue
             env, ijk = self._surface[name]
-            sel = torch.isin(env, envs)
-            for k, v in measure_opening(self.tissue.grid, name, torch.searchsorted(envs, env[sel]), ijk[sel], len(envs)).items():
+            sel = ops.isin(env, envs)
+            for k, x in measure_opening(self.tissue.grid, name, ops.searchsorted(envs, env[sel]), ijk[sel], len(envs)).items():
                 if k.endswith("_center_m"):
-                    self._centres[name][envs] = v
-                    v = v.to(torch.float32)
-                self._wound[k][envs] = v
+                    v(self._centres[name])[envs] = x
+                    x = ops.astype(x, ops.float32)
+                v(self._wound[k])[envs] = x
             changed.append(envs)
         if changed:
-            envs = torch.unique(torch.cat(changed))
-            self._wound["tunnel_length_m"][envs] = tunnel_length(self._centres["external"][envs], self._centres["internal"][envs])
+            envs = ops.unique(ops.cat(changed))
+            centre = {name: v(self._centres[name])[envs] for name in OPENINGS}
+            v(self._wound["tunnel_length_m"])[envs] = tunnel_length(centre["external"], centre["internal"])
             self._refresh_wound_info()
 
     def _refresh_wound_info(self) -> None:
         """The wound's entries of ``info`` (mm, degrees), rebuilt only when a wound changes."""
-        w = self._wound
+        ops, v = self._ops, self._ops.view
+        w = {k: v(x) for k, x in self._wound.items()}
         phi = angle_about_axis(w["external_center_m"])
         sector = self.sector_layout.sector_of(phi)
         # m, NaN without an external opening: the rules read it every step
-        self._entry_inside_limbus = self.eye.limbus_radius_m.to(torch.float32) - w["external_center_m"][:, :2].norm(dim=1)
+        inside = ops.astype(v(self.eye.limbus_radius_m), ops.float32) - ops.norm(w["external_center_m"][:, :2])
+        self._entry_inside_limbus = ops.tensor(inside)
         # Measures of a wound that is not there yet read 0 (sector and half read -1 then), not NaN: NaN != NaN
         # breaks every equality check on info (gymnasium's check_env, replays compared step by step). Converted
         # together: a wound changes on many steps of an incision.
-        lengths = torch.stack([self._entry_inside_limbus, w["external_width_m"], w["internal_width_m"], w["tunnel_length_m"]])
-        values = torch.nan_to_num(torch.cat([torch.rad2deg(phi)[None], lengths * 1e3]).to(torch.float32), nan=0.0)
+        lengths = ops.stack([inside, w["external_width_m"], w["internal_width_m"], w["tunnel_length_m"]])
+        values = ops.nan_to_num(ops.astype(ops.cat([ops.rad2deg(phi)[None], lengths * 1e3]), ops.float32), nan=0.0)
         names = ("wound_phi_deg", "entry_inside_limbus_mm", "external_width_mm", "internal_width_mm", "tunnel_length_mm")
-        self._wound_info = dict(zip(names, values.unbind(0)))
-        self._wound_info.update(sector=sector, half=half_of_sector(sector), perforations=w["internal_perforations"].clone())
+        self._wound_info = dict(zip(names, ops.tensor(values).unbind(0)))
+        self._wound_info.update(
+            sector=ops.tensor(sector), half=ops.tensor(half_of_sector(sector)),
+            perforations=ops.tensor(ops.copy(w["internal_perforations"])),
+        )
 
     def _blade_angle_deg(self) -> torch.Tensor:
         """(B,) angle (degrees) between the blade's plane and the iris plane: that of its face normal to the axis

@@ -21,7 +21,7 @@ import torch
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.tissue import Tissue, tissue_at
-from mani_skill_cataract.arrays import NumpyOps, TorchOps
+from mani_skill_cataract.arrays import NumpyOps, ops_of
 
 # Tissue that is stored (and can be cut): everything solid.
 FLUIDS = (Tissue.AIR, Tissue.AQUEOUS, Tissue.VITREOUS)
@@ -152,7 +152,7 @@ class VoxelGrid:
         return views
 
     def _backend(self, a) -> tuple:
-        ops = NumpyOps if isinstance(a, np.ndarray) else TorchOps
+        ops = ops_of(a)
         return ops, self.arrays(ops)
 
     # ------------------------------------------------------------------------------------------- queries
@@ -201,26 +201,29 @@ class VoxelGrid:
         runs[sel] = run
         return ids, runs
 
+    # These take torch tensors or NumPy arrays (the env's wound measures on the CPU) and answer in the same kind.
     def run_of(self, ids: torch.Tensor) -> torch.Tensor:
         """Runs (int64) of voxel ids (all >= 0)."""
-        return torch.searchsorted(self.run_id0, ids, right=True) - 1
+        ops, a = self._backend(ids)
+        return ops.searchsorted(a["run_id0"], ids, right=True) - 1
 
     @single_threaded_on_cpu
     def labels(self, ids: torch.Tensor) -> torch.Tensor:
         """Tissue labels (uint8) of voxel ids (all >= 0)."""
-        return self.run_label[self.run_of(ids)]
+        return self._backend(ids)[1]["run_label"][self.run_of(ids)]
 
     def locate(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Runs (int64), offsets within their runs and keys ``c * nz + k`` of voxel ids (all >= 0)."""
+        a = self._backend(ids)[1]
         run = self.run_of(ids)
-        offset = ids - self.run_id0[run]
-        return run, offset, self.run_key[run] + offset
+        offset = ids - a["run_id0"][run]
+        return run, offset, a["run_key"][run] + offset
 
     def key_indices(self, key: torch.Tensor) -> torch.Tensor:
         """Voxel indices (i, j, k) (int64, (..., 3)) of voxel keys."""
         nx, ny, nz = self.shape
         col = key // nz
-        return torch.stack([col // ny, col % ny, key % nz], dim=-1)
+        return ops_of(key).stack([col // ny, col % ny, key % nz], -1)
 
     @single_threaded_on_cpu
     def indices(self, ids: torch.Tensor) -> torch.Tensor:
@@ -233,7 +236,9 @@ class VoxelGrid:
 
     def index_centers(self, ijk: torch.Tensor) -> torch.Tensor:
         """World centres (float64, (..., 3)) of voxel indices (..., 3)."""
-        return self.origin_m.to(ijk.device) + (ijk.to(torch.float64) + 0.5) * self.voxel_size_m
+        ops, a = self._backend(ijk)
+        origin = a["origin_m"] if ops is NumpyOps else self.origin_m.to(ijk.device)
+        return origin + (ops.astype(ijk, ops.float64) + 0.5) * self.voxel_size_m
 
     # ------------------------------------------------------------------------------------------- building
     @classmethod

@@ -49,6 +49,7 @@ import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
+from mani_skill_cataract.arrays import NumpyOps, ops_of
 from mani_skill_cataract.tissue.model import TissueModel
 
 OPENINGS = ("external", "internal")
@@ -57,24 +58,26 @@ MIN_PERFORATION_AREA_M2 = (0.1e-3) ** 2  # a hole smaller than 0.1 x 0.1 mm is a
 _NAN = float("nan")
 
 
-def _opening(centres: torch.Tensor, env: torch.Tensor, num_envs: int, h: float):
+def _opening(centres, env, num_envs: int, h: float):
     """Per-env centroid (B, 3) and long-axis extent + h (B,) of voxel centres (N, 3) float64; NaN where empty."""
-    dev = centres.device
-    count = torch.bincount(env, minlength=num_envs).to(torch.float64)
-    total = torch.zeros(num_envs, 3, dtype=torch.float64, device=dev).index_add_(0, env, centres)
+    ops = ops_of(centres)
+    count = ops.astype(ops.bincount(env, minlength=num_envs), ops.float64)
+    total = ops.zeros((num_envs, 3), ops.float64, centres)
+    ops.index_add(total, env, centres)
     some = count > 0
-    mean = total / count.clamp(min=1)[:, None]
+    mean = total / ops.clip(count, lo=1.0)[:, None]
     d = centres - mean[env]
-    cov = torch.zeros(num_envs, 3, 3, dtype=torch.float64, device=dev).index_add_(0, env, d[:, :, None] * d[:, None, :])
-    cov = cov / count.clamp(min=1)[:, None, None]
-    cov = torch.where(some[:, None, None], cov, torch.eye(3, dtype=torch.float64, device=dev))
-    _, vecs = torch.linalg.eigh(cov)  # ascending eigenvalues: [..., 0] ~ the opening's normal, [..., -1] its long axis
+    cov = ops.zeros((num_envs, 3, 3), ops.float64, centres)
+    ops.index_add(cov, env, d[:, :, None] * d[:, None, :])
+    cov = cov / ops.clip(count, lo=1.0)[:, None, None]
+    cov = ops.where(some[:, None, None], cov, ops.eye(3, ops.float64, centres))
+    _, vecs = ops.eigh(cov)  # ascending eigenvalues: [..., 0] ~ the opening's normal, [..., -1] its long axis
     along = (d * vecs[env, :, -1]).sum(-1)
-    hi = torch.full((num_envs,), -torch.inf, dtype=torch.float64, device=dev).scatter_reduce_(0, env, along, "amax")
-    lo = torch.full((num_envs,), torch.inf, dtype=torch.float64, device=dev).scatter_reduce_(0, env, along, "amin")
-    width = torch.where(some, hi - lo + h, torch.full_like(hi, _NAN))
-    mean = torch.where(some[:, None], mean, torch.full_like(mean, _NAN))
-    return mean, width
+    hi, lo = ops.full(num_envs, -math.inf, count), ops.full(num_envs, math.inf, count)
+    ops.index_max(hi, env, along)
+    ops.index_min(lo, env, along)
+    width = ops.where(some, hi - lo + h, _NAN)
+    return ops.where(some[:, None], mean, _NAN), width
 
 
 def count_openings(columns: np.ndarray, voxel_size_m: float) -> int:
@@ -108,54 +111,57 @@ def _cornea_labels(device: torch.device) -> torch.Tensor:
 def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Of removed voxels ``(env, ids)``: the corneal ones at the external and at the internal surface.
 
-    Returns ``{"external": (env, ijk), "internal": (env, ijk)}`` (int64; ijk (N, 3) voxel indices). Whether a voxel
-    lies at a surface is fixed by the grid (no tissue stored above, or below, it), so an env can collect its
-    openings' voxels step by step from the voxels each step removes.
+    Returns ``{"external": (env, ijk), "internal": (env, ijk)}`` (int64; ijk (N, 3) voxel indices), torch tensors or
+    NumPy arrays as the input. Whether a voxel lies at a surface is fixed by the grid (no tissue stored above, or
+    below, it), so an env can collect its openings' voxels step by step from the voxels each step removes.
     """
-    grid, dev = model.grid, model.device
-    if not ids.numel():
-        empty = (torch.zeros(0, dtype=torch.int64, device=dev), torch.zeros(0, 3, dtype=torch.int64, device=dev))
+    grid, ops = model.grid, ops_of(ids)
+    if not len(ids):
+        empty = (ops.zeros(0, ops.int64, ids), ops.zeros((0, 3), ops.int64, ids))
         return {"external": empty, "internal": empty}
     # The openings are the removed corneal voxels at the top (external) and the bottom (internal) of their
     # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved. The voxel
     # above one is stored when it is in the same run or the next run starts right above it in the same column
     # (runs are sorted by key); likewise below.
-    nz, last = grid.shape[2], len(grid.run_key) - 1
+    a, nz, last = grid.arrays(ops), grid.shape[2], len(grid.run_key) - 1
     run, offset, key = grid.locate(ids)
     ijk = grid.key_indices(key)
     k = ijk[:, 2]
-    next_run, prev_run = (run + 1).clamp(max=last), (run - 1).clamp(min=0)
-    above = (offset < grid.run_length[run] - 1) | ((grid.run_key[next_run] == key + 1) & (run < last) & (k < nz - 1))
-    below = (offset > 0) | ((grid.run_key[prev_run] + grid.run_length[prev_run] == key) & (run > 0) & (k > 0))
-    cornea = torch.isin(grid.run_label[run], _cornea_labels(dev))
+    next_run, prev_run = ops.clip(run + 1, hi=last), ops.clip(run - 1, lo=0)
+    run_key, run_length = a["run_key"], a["run_length"]
+    above = (offset < run_length[run] - 1) | ((run_key[next_run] == key + 1) & (run < last) & (k < nz - 1))
+    below = (offset > 0) | ((run_key[prev_run] + run_length[prev_run] == key) & (run > 0) & (k > 0))
+    cornea = ops.isin(a["run_label"][run], ops.view(_cornea_labels(model.device)))
     return {name: (env[sel], ijk[sel]) for name, sel in (("external", cornea & ~above), ("internal", cornea & ~below))}
 
 
 def measure_opening(grid, name: str, env: torch.Tensor, ijk: torch.Tensor, num_rows: int) -> dict[str, torch.Tensor]:
-    """One opening's measures of ``num_rows`` environments from its surface voxels (``env``: rows 0..num_rows-1).
+    """One opening's measures of ``num_rows`` environments from its surface voxels (``env``: rows 0..num_rows-1),
+    torch tensors or NumPy arrays as the input.
 
     ``name`` is ``"external"`` or ``"internal"``; the centre is float64 here (the tunnel is measured from it),
     float32 in :func:`measure_openings`; the internal opening's perforations come with it.
     """
-    h = grid.voxel_size_m
+    ops, h = ops_of(ijk), grid.voxel_size_m
     centre, width = _opening(grid.index_centers(ijk), env, num_rows, h)
-    out = {f"{name}_center_m": centre, f"{name}_width_m": width.to(torch.float32)}
+    out = {f"{name}_center_m": centre, f"{name}_width_m": ops.astype(width, ops.float32)}
     if name == "internal":
-        perforations = torch.zeros(num_rows, dtype=torch.int64)
-        if env.numel():
-            order = torch.argsort(env, stable=True)
-            env_np, ijk_np = env[order].cpu().numpy(), ijk[order].cpu().numpy()
+        perforations = np.zeros(num_rows, dtype=np.int64)
+        if len(env):
+            order = ops.argsort_stable(env)
+            env_np, ijk_np = ops.to_numpy(env[order]), ops.to_numpy(ijk[order])
             bounds = np.searchsorted(env_np, np.arange(num_rows + 1))
             for b in np.nonzero(np.diff(bounds))[0]:
                 # The posterior surface is a height field over the columns: count components of its columns.
                 perforations[b] = count_openings(ijk_np[bounds[b] : bounds[b + 1], :2], h)
-        out["internal_perforations"] = perforations.to(env.device)
+        out["internal_perforations"] = perforations if ops is NumpyOps else torch.from_numpy(perforations).to(env.device)
     return out
 
 
 def tunnel_length(external_center_m: torch.Tensor, internal_center_m: torch.Tensor) -> torch.Tensor:
-    """(B,) float32 distance between the openings' centres (B, 3) float64: the tunnel's length."""
-    return (external_center_m - internal_center_m).norm(dim=-1).to(torch.float32)
+    """(B,) float32 distance between the openings' centres (B, 3) float64: the tunnel's length (either kind)."""
+    ops = ops_of(external_center_m)
+    return ops.astype(ops.norm(external_center_m - internal_center_m), ops.float32)
 
 
 def measure_openings(grid, surface: dict[str, tuple[torch.Tensor, torch.Tensor]], num_rows: int) -> dict[str, torch.Tensor]:
