@@ -64,6 +64,16 @@ class TorchOps:
         return torch.argsort(a, stable=True)
 
     @staticmethod
+    def segment_sum(values: torch.Tensor, idx: torch.Tensor, n: int) -> torch.Tensor:
+        """(n, ...) sums of the rows of ``values`` (N, ...) by their segment ``idx`` (N,) in [0, n)."""
+        return torch.zeros((n,) + tuple(values.shape[1:]), dtype=values.dtype, device=values.device).index_add_(0, idx, values)
+
+    @staticmethod
+    def segment_gram(d: torch.Tensor, idx: torch.Tensor, n: int) -> torch.Tensor:
+        """(n, K, K) sums of the outer products of the rows of ``d`` (N, K) by their segment ``idx`` (N,)."""
+        return TorchOps.segment_sum(d[:, :, None] * d[:, None, :], idx, n)
+
+    @staticmethod
     def index_max(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor) -> None:
         """``out[idx] = max(out[idx], values)`` in place, over repeated indices too."""
         out.scatter_reduce_(0, idx, values, "amax")
@@ -119,6 +129,24 @@ class NumpyOps:
     @staticmethod
     def bincount(a: np.ndarray, minlength: int = 0) -> np.ndarray:
         return np.bincount(a, minlength=minlength)
+
+    @staticmethod
+    def segment_sum(values: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
+        """(n, ...) sums (float64) of the rows of ``values`` (N, ...) by their segment ``idx`` (N,) in [0, n): a
+        weighted bincount per column (np.add.at on rows of thousands of voxels costs several times more)."""
+        columns = values.reshape(len(values), -1)
+        sums = [np.bincount(idx, weights=columns[:, j], minlength=n) for j in range(columns.shape[1])]
+        return np.stack(sums, 1).reshape((n,) + values.shape[1:])
+
+    @staticmethod
+    def segment_gram(d: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
+        """(n, K, K) sums of the outer products of the rows of ``d`` (N, K) by their segment ``idx`` (N,): one
+        product d_s^T d_s per segment (on the CPU the env measures one at a time), not N outer products."""
+        out = np.zeros((n, d.shape[1], d.shape[1]))
+        for s in range(n):
+            rows = d if n == 1 else d[idx == s]
+            out[s] = rows.T @ rows
+        return out
 
     @staticmethod
     def to_numpy(a: np.ndarray) -> np.ndarray:
@@ -199,8 +227,8 @@ def resolve_backend(device: torch.device, backend: str | None = None) -> str:
 
 
 def ops_of(a):
-    """The operations of an array's kind: NumPy for NumPy arrays, torch for tensors."""
-    return NumpyOps if isinstance(a, np.ndarray) else TorchOps
+    """The operations of an array's kind: NumPy for NumPy arrays (and scalars), torch for tensors."""
+    return NumpyOps if isinstance(a, (np.ndarray, np.generic)) else TorchOps
 
 
 def ops_for(backend: str):

@@ -201,7 +201,8 @@ class VoxelGrid:
         runs[sel] = run
         return ids, runs
 
-    # These take torch tensors or NumPy arrays (the env's wound measures on the CPU) and answer in the same kind.
+    # These take torch tensors, or NumPy arrays for a grid on the CPU (the env's wound measures there), and answer
+    # in the same kind.
     def run_of(self, ids: torch.Tensor) -> torch.Tensor:
         """Runs (int64) of voxel ids (all >= 0)."""
         ops, a = self._backend(ids)

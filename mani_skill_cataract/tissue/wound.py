@@ -62,14 +62,10 @@ def _opening(centres, env, num_envs: int, h: float):
     """Per-env centroid (B, 3) and long-axis extent + h (B,) of voxel centres (N, 3) float64; NaN where empty."""
     ops = ops_of(centres)
     count = ops.astype(ops.bincount(env, minlength=num_envs), ops.float64)
-    total = ops.zeros((num_envs, 3), ops.float64, centres)
-    ops.index_add(total, env, centres)
     some = count > 0
-    mean = total / ops.clip(count, lo=1.0)[:, None]
+    mean = ops.segment_sum(centres, env, num_envs) / ops.clip(count, lo=1.0)[:, None]
     d = centres - mean[env]
-    cov = ops.zeros((num_envs, 3, 3), ops.float64, centres)
-    ops.index_add(cov, env, d[:, :, None] * d[:, None, :])
-    cov = cov / ops.clip(count, lo=1.0)[:, None, None]
+    cov = ops.segment_gram(d, env, num_envs) / ops.clip(count, lo=1.0)[:, None, None]
     cov = ops.where(some[:, None, None], cov, ops.eye(3, ops.float64, centres))
     _, vecs = ops.eigh(cov)  # ascending eigenvalues: [..., 0] ~ the opening's normal, [..., -1] its long axis
     along = (d * vecs[env, :, -1]).sum(-1)
@@ -167,14 +163,16 @@ def tunnel_length(external_center_m: torch.Tensor, internal_center_m: torch.Tens
 def measure_openings(grid, surface: dict[str, tuple[torch.Tensor, torch.Tensor]], num_rows: int) -> dict[str, torch.Tensor]:
     """The wound's measures (module docstring) of ``num_rows`` environments from their surface voxels.
 
-    ``surface`` is :func:`surface_voxels`' output with ``env`` holding row indices 0..num_rows-1 (any order).
+    ``surface`` is :func:`surface_voxels`' output with ``env`` holding row indices 0..num_rows-1 (any order),
+    torch tensors or NumPy arrays (answered in the same kind).
     """
     out = {}
     for name in OPENINGS:
         out.update(measure_opening(grid, name, *surface[name], num_rows))
     out["tunnel_length_m"] = tunnel_length(out["external_center_m"], out["internal_center_m"])
+    ops = ops_of(out["tunnel_length_m"])
     for name in OPENINGS:
-        out[f"{name}_center_m"] = out[f"{name}_center_m"].to(torch.float32)
+        out[f"{name}_center_m"] = ops.astype(out[f"{name}_center_m"], ops.float32)
     return out
 
 
