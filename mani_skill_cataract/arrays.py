@@ -134,7 +134,7 @@ class NumpyOps:
     def segment_sum(values: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
         """(n, ...) sums (float64) of the rows of ``values`` (N, ...) by their segment ``idx`` (N,) in [0, n): a
         weighted bincount per column (np.add.at on rows of thousands of voxels costs several times more)."""
-        columns = values.reshape(len(values), -1)
+        columns = values.reshape(len(values), int(np.prod(values.shape[1:])))  # (-1 cannot size an empty one)
         sums = [np.bincount(idx, weights=columns[:, j], minlength=n) for j in range(columns.shape[1])]
         return np.stack(sums, 1).reshape((n,) + values.shape[1:])
 

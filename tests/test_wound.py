@@ -19,7 +19,7 @@ from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import Tissue
 from mani_skill_cataract.tissue.grid import VoxelGrid
 from mani_skill_cataract.tissue.model import TissueModel
-from mani_skill_cataract.tissue.wound import count_openings, wound_geometry
+from mani_skill_cataract.tissue.wound import _opening, count_openings, wound_geometry
 
 MM = 1e-3
 H = 0.05 * MM
@@ -188,3 +188,18 @@ def test_specks_beside_an_opening_are_not_perforations():
     assert count_openings(np.vstack([square, square + [0, 9]]), h) == 2  # three columns apart: two holes
     assert count_openings(np.vstack([square, [[40, 40]]]), h) == 1  # a lone speck far away is no hole either
     assert count_openings(np.zeros((0, 2), dtype=np.int64), h) == 0
+
+
+@pytest.mark.parametrize("n", [0, 1, 500])
+def test_an_opening_measures_the_same_from_numpy_and_torch(n):
+    """On the CPU the env measures openings on NumPy arrays, on CUDA on torch: same centres and widths, NaN for
+    a row without voxels (row 1 always)."""
+    rng = np.random.default_rng(n)
+    centres = rng.normal(size=(n, 3)) * np.array([1.0, 0.3, 0.05]) * 1e-3
+    env = rng.choice([0, 2], size=n)
+    mean_np, width_np = _opening(centres, env, 3, 0.05e-3)
+    mean_t, width_t = _opening(torch.from_numpy(centres), torch.from_numpy(env), 3, 0.05e-3)
+    assert isinstance(mean_np, np.ndarray) and mean_np.dtype == np.float64 and width_np.shape == (3,)
+    np.testing.assert_allclose(mean_np, mean_t.numpy(), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(width_np, width_t.numpy(), rtol=1e-10, atol=0)
+    assert (np.isfinite(width_np) == (np.bincount(env, minlength=3) > 0)).all() and np.isnan(width_np[1])
