@@ -1,5 +1,5 @@
 """Array operations spelled once for two backends, torch and NumPy: the tissue model's batched step and the
-task's per-step bookkeeping (reward, success, info) use them.
+task's per-step bookkeeping (info, reward, technique rules, the wound's measures) use them.
 
 A step of one environment is about a hundred small array operations. On the CPU each costs about 7 us as a torch call
 and about 1.5 us in NumPy; the CPU's default is the compiled step (:mod:`~mani_skill_cataract.tissue.kernel`), and
@@ -66,7 +66,8 @@ class TorchOps:
     @staticmethod
     def segment_sum(values: torch.Tensor, idx: torch.Tensor, n: int) -> torch.Tensor:
         """(n, ...) sums of the rows of ``values`` (N, ...) by their segment ``idx`` (N,) in [0, n)."""
-        return torch.zeros((n,) + tuple(values.shape[1:]), dtype=values.dtype, device=values.device).index_add_(0, idx, values)
+        out = torch.zeros((n,) + tuple(values.shape[1:]), dtype=values.dtype, device=values.device)
+        return out.index_add_(0, idx, values)
 
     @staticmethod
     def segment_gram(d: torch.Tensor, idx: torch.Tensor, n: int) -> torch.Tensor:
@@ -123,12 +124,8 @@ class NumpyOps:
     cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, amin, amax = (
         np.concatenate, np.stack, np.where, np.floor, np.sqrt, np.sin, np.arccos, np.arctan2, np.rad2deg, np.remainder,
         np.maximum, np.amin, np.amax)
-    isin, isnan, nan_to_num, eigh = np.isin, np.isnan, np.nan_to_num, np.linalg.eigh
+    bincount, isin, isnan, nan_to_num, eigh = np.bincount, np.isin, np.isnan, np.nan_to_num, np.linalg.eigh
     index_max, index_min = staticmethod(np.maximum.at), staticmethod(np.minimum.at)
-
-    @staticmethod
-    def bincount(a: np.ndarray, minlength: int = 0) -> np.ndarray:
-        return np.bincount(a, minlength=minlength)
 
     @staticmethod
     def segment_sum(values: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:

@@ -41,7 +41,7 @@ from typing import Any
 
 import torch
 
-from mani_skill_cataract.arrays import TorchOps
+from mani_skill_cataract.arrays import ops_of
 
 TECHNIQUE_FLAGS: tuple[str, ...] = (
     "entry_too_posterior",
@@ -123,15 +123,14 @@ class TechniqueRules:
         perforations: torch.Tensor,
         chamber_depth_m: torch.Tensor,
         torn: torch.Tensor,
-        ops=TorchOps,
     ) -> torch.Tensor:
         """(B, len(TECHNIQUE_FLAGS)) bool: the rules broken by the current state (NaN measurements break none).
 
         ``opened``: the internal opening has reached its full size (the chamber is entered); the tunnel is only
         judged from then on, as it is still growing before; ``withdrawn``: the blade has left the opened wound.
         ``entry_inside_limbus_m``: the limbus radius minus the
-        external opening centre's radius (NaN without one). ``ops``: the arrays' backend
-        (:mod:`~mani_skill_cataract.arrays`; the env passes NumPy views of its state on the CPU).
+        external opening centre's radius (NaN without one). Torch tensors, or NumPy arrays (the env's views of its
+        state on the CPU), answered in the same kind.
         """
         mm = 1e-3
         inside = entry_inside_limbus_m
@@ -148,4 +147,4 @@ class TechniqueRules:
             "multiple_perforations": withdrawn & (perforations > self.max_perforations),
             "blunt_tear": torn > 0,
         }
-        return ops.stack([flags[f] for f in TECHNIQUE_FLAGS], -1)
+        return ops_of(opened).stack([flags[f] for f in TECHNIQUE_FLAGS], -1)

@@ -211,8 +211,8 @@ def test_an_info_kept_does_not_change_as_the_env_steps_on():
 
 
 def test_the_task_gives_the_same_rewards_and_info_on_numpy_and_on_torch():
-    """On the CPU evaluate(), the reward and the state summary run on NumPy views of the state, on CUDA on torch:
-    driven alike, both give the same."""
+    """On the CPU the per-step bookkeeping (info, reward, state summary, rules, the wound's measures) runs on NumPy
+    views of the state, on CUDA on torch: driven alike, both give the same."""
     envs = [make("high_poly", reward_technique_penalty=3.0, technique_rules=dict(max_chamber_depth_mm=0.3)) for _ in range(2)]
     envs[1].unwrapped._use_task_ops(TorchOps)
     runs = [straight_cut(env, tilt_up_deg=5.0, withdraw=False) for env in envs]

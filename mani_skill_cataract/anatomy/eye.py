@@ -7,11 +7,11 @@ from typing import Sequence
 
 import torch
 
-from mani_skill_cataract.arrays import TorchOps
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.tissue import tissue_at
+from mani_skill_cataract.arrays import ops_of
 from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir, cache_key, cached_folder
 
 PROFILE_SAMPLES = 1025  # the posterior corneal profile's table: ~6 um apart, interpolation error well under 1 um
@@ -52,13 +52,14 @@ class Eye:
         u = torch.linspace(0.0, 1.0, PROFILE_SAMPLES, dtype=self.geometry.R_g.dtype, device=self.geometry.device)
         return self.geometry.cornea_posterior_z(self.geometry.r_l[:, None] * u)
 
-    def cornea_posterior_z_m(self, r_m, ops=TorchOps):
-        """(B,) z of the posterior corneal surface at radii ``r_m`` (B,), clamped to [0, r_l]; ``ops``: the arrays'
-        backend (:mod:`~mani_skill_cataract.arrays`; NumPy views of the eye's tensors for NumPy arrays).
+    def cornea_posterior_z_m(self, r_m):
+        """(B,) z of the posterior corneal surface at radii ``r_m`` (B,), clamped to [0, r_l]: a torch tensor, or a
+        NumPy array (from NumPy views of the eye's tensors) for a NumPy array.
 
         Interpolated in a per-eye table: the exact solve (:meth:`EyeGeometry.cornea_posterior_z`) bisects, too slow
         for every step.
         """
+        ops = ops_of(r_m)
         table, v = self._posterior_table, ops.view
         x = ops.clip(ops.astype(r_m, v(table).dtype) / v(self.geometry.r_l), 0.0, 1.0) * (PROFILE_SAMPLES - 1)
         i = ops.clip(ops.astype(ops.floor(x), ops.int64), hi=PROFILE_SAMPLES - 2)
@@ -72,12 +73,12 @@ class Eye:
         """(B,) int64: where each eye's row of the posterior table starts in the flat table."""
         return torch.arange(self.geometry.batch_size, device=self.geometry.device) * PROFILE_SAMPLES
 
-    def cornea_anterior_z_m(self, r_m, ops=TorchOps):
-        """z of the anterior corneal sphere at radii ``r_m`` (B, ...) (inside the limbus: the corneal surface);
-        ``ops`` as for :meth:`cornea_posterior_z_m`."""
-        g, v = self.geometry, ops.view
-        r = ops.astype(r_m, v(g.R_a).dtype)  # in the eye's dtype
-        b = lambda x: v(x).reshape((-1,) + (1,) * (r.ndim - 1))  # noqa: E731  (the eye's (B,) against (B, ...) radii)
+    def cornea_anterior_z_m(self, r_m):
+        """z of the anterior corneal sphere at radii ``r_m`` (B, ...) (inside the limbus: the corneal surface); the
+        same kind of array as ``r_m``, as for :meth:`cornea_posterior_z_m`."""
+        g, ops = self.geometry, ops_of(r_m)
+        r = ops.astype(r_m, ops.view(g.R_a).dtype)  # in the eye's dtype
+        b = lambda x: g._b(ops.view(x), r)  # noqa: E731
         return b(g.z_ca) + ops.sqrt(ops.clip(b(g.R_a) ** 2 - r**2, lo=0.0))
 
     @cached_property

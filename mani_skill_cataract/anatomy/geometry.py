@@ -127,7 +127,7 @@ class EyeGeometry:
 
     # ---- profile functions; every scalar argument broadcasts as (B, 1) against (B, N) -------------------
     def _b(self, x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        return x.reshape(-1, *([1] * (like.dim() - 1)))
+        return x.reshape(-1, *([1] * (like.ndim - 1)))  # (torch tensors or NumPy arrays)
 
     def cornea_thickness(self, rho: torch.Tensor) -> torch.Tensor:
         """Thickness along the anterior normal at the anterior point of cylindrical radius ``rho``."""

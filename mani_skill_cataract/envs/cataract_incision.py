@@ -88,12 +88,12 @@ from mani_skill_cataract.anatomy import Eye, EyeParams, Tissue
 from mani_skill_cataract.anatomy.eye import mesh_dir
 from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS_APPEARANCE, RENDER_MESH, RENDERED_PARTS, STAGES
 from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
+from mani_skill_cataract.arrays import NumpyOps, TorchOps
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
-from mani_skill_cataract.arrays import NumpyOps, TorchOps
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
 from mani_skill_cataract.tissue.wound import OPENINGS, measure_opening, measure_openings, surface_voxels, tunnel_length, wound_geometry
@@ -687,7 +687,7 @@ class CataractIncisionEnv(BaseEnv):
             perforations=ops.tensor(ops.copy(w["internal_perforations"])),
         )
 
-    def _blade_angle_deg(self) -> torch.Tensor:
+    def _blade_angle_deg(self):
         """(B,) angle (degrees) between the blade's plane and the iris plane: that of its face normal to the axis
         (an array of ``self._ops``)."""
 
@@ -708,15 +708,14 @@ class CataractIncisionEnv(BaseEnv):
         r = ops.norm(p[:, :2])
         z = ops.astype(p[:, 2], ops.float64)
         under = r < v(self.eye.limbus_radius_m)
-        posterior = self.eye.cornea_posterior_z_m(r, ops)
-        in_cornea = under & (z <= self.eye.cornea_anterior_z_m(r, ops)) & (z >= posterior)
+        posterior = self.eye.cornea_posterior_z_m(r)
+        in_cornea = under & (z <= self.eye.cornea_anterior_z_m(r)) & (z >= posterior)
         in_chamber = under & (z < posterior) & (v(distance)[:, 0] < 0)  # the edge's first point is the tip
         return in_cornea, ops.astype(ops.where(in_chamber, posterior - z, 0.0), ops.float32)
 
     def _update_incision(self, env: torch.Tensor, ids: torch.Tensor) -> None:
         """After the tissue step, which removed voxels ``(env, ids)``: re-measure changed wounds, latch the
-        opening, check the technique rules. On NumPy views of the state on the CPU (see :meth:`evaluate`), the
-        wound's measures excepted."""
+        opening, check the technique rules. On NumPy views of the state on the CPU (see :meth:`evaluate`)."""
         t, ops, v = self.tissue, self._ops, self._ops.view
         opened, new_flags = v(self._opened), v(self._new_flags)  # updated in place, through the views
         if ids.numel():
@@ -741,7 +740,7 @@ class CataractIncisionEnv(BaseEnv):
             external_width_m=w["external_width_m"], internal_width_m=w["internal_width_m"],
             blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_deg=self._blade_angle_deg(),
             tip_in_cornea=in_cornea, perforations=w["internal_perforations"], chamber_depth_m=chamber_depth,
-            torn=v(t.torn_count).sum(1), ops=ops,
+            torn=v(t.torn_count).sum(1),
         )
         flags = v(self._flags)
         new_flags[...] = now & ~flags

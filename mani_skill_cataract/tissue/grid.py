@@ -15,7 +15,6 @@ import functools
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry

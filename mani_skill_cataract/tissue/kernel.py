@@ -65,7 +65,8 @@ def _find(keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0
         run = np.int64(col_run[col])
         for i in range(search_steps.shape[0]):  # to the column's last run that starts at or before the key
             cand = min(run + search_steps[i], last_run)
-            # Branch-free: which way a step goes is a coin toss to the CPU, and mispredicted branches cost a lookup 4x.
+            # Branch-free: which way a step goes is a coin toss to the CPU; with a branch here, lookups of random
+            # keys ran 6-20x slower in a micro-benchmark.
             run += (cand - run) * np.int64(run_key[cand] <= key)
         offset = key - run_key[run]
         if 0 <= offset < run_length[run]:

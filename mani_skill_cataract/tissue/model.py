@@ -27,9 +27,9 @@ import torch
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy.tissue import Tissue
+from mani_skill_cataract.arrays import NumpyOps, ops_for, resolve_backend
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 from mani_skill_cataract.tissue import kernel
-from mani_skill_cataract.arrays import NumpyOps, ops_for, resolve_backend
 from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
 
 NUM_LABELS = len(Tissue)
