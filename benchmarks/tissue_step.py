@@ -14,7 +14,8 @@ For each voxel size it reports:
   at the axis and pitched 25 deg, and moves along the blade at full speed (0.2 mm/step) for ``--cut-steps``
   steps (through the cornea), then back out as many steps. Only env.step calls are timed;
 - the same for an approach: the tool ``--approach-mm`` further back along the blade's line, moving towards the
-  eye without reaching the grid's box (the model's fast path, which looks nothing up; the "written" column counts the steps that did not take it);
+  eye without reaching the grid's box (the model's fast path, which looks nothing up; the "written" column
+  counts the steps that did not take it);
 - the model's own time per step (``TissueModel.step``, timed by wrapping the env's model's method), in ms, and
   as a share of the model-off step ("model share": 0.10 = the model's step adds 10 %). The env-step ratio also
   includes what the task computes from the model (wound measures, technique rules, info), which
