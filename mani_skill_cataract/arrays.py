@@ -124,7 +124,12 @@ class NumpyOps:
     cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, amin, amax = (
         np.concatenate, np.stack, np.where, np.floor, np.sqrt, np.sin, np.arccos, np.arctan2, np.rad2deg, np.remainder,
         np.maximum, np.amin, np.amax)
-    bincount, isin, isnan, nan_to_num, eigh = np.bincount, np.isin, np.isnan, np.nan_to_num, np.linalg.eigh
+    bincount, isnan, nan_to_num, eigh = np.bincount, np.isnan, np.nan_to_num, np.linalg.eigh
+
+    @staticmethod
+    def isin(a: np.ndarray, values: np.ndarray) -> np.ndarray:
+        # One value (one CPU env): a comparison, a twentieth of np.isin's cost
+        return a == values[0] if len(values) == 1 else np.isin(a, values)
     index_max, index_min = staticmethod(np.maximum.at), staticmethod(np.minimum.at)
 
     @staticmethod

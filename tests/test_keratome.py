@@ -279,6 +279,14 @@ def test_agent_basics(env):
     assert agent.tcp.name == "blade_tip"
     assert all(bool(link.disable_gravity.all()) for link in agent.robot.links)
     _reset(env, "pd_ee_delta_pose")
+    for _ in range(2):
+        # The CPU's direct read of the tip is ManiSkill's, to the bit, and a new tensor (kept values stay put).
+        raw = agent.tcp_raw_pose
+        assert raw.dtype == torch.float32 and raw.shape == (1, 7) and torch.equal(raw, agent.tcp.pose.raw_pose)
+        kept = raw.clone()
+        env.step(torch.tensor([[0.3, -0.5, 0.2, 0.4, -0.2, 0.6]]))
+        assert torch.equal(raw, kept) and not torch.equal(agent.tcp_raw_pose, kept)
+    _reset(env, "pd_ee_delta_pose")
     p, r = _tcp(env)
     np.testing.assert_allclose(p, Q0[:3], atol=1e-7)  # TCP position == prismatic joint values
     r_expected = tool_pose_from_joints(torch.tensor([Q0], dtype=torch.float64))[1][0].numpy()

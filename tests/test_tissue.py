@@ -4,6 +4,7 @@ from __future__ import annotations
 import copy
 import math
 
+import numpy as np
 import pytest
 import torch
 from mani_skill.utils.geometry.rotation_conversions import quaternion_multiply
@@ -222,6 +223,9 @@ def test_the_compiled_numpy_and_torch_steps_cut_and_tear_the_same_voxels():
                 assert torch.equal(getattr(m, count), getattr(reference, count)), (name, count)
             assert torch.allclose(m.stress_m3, reference.stress_m3, rtol=1e-12, atol=0), name
             assert all(torch.equal(x, y) for x, y in zip(m.step_removed(), reference.step_removed())), name
+            arrays = m.step_removed_arrays()  # what the env reads: the step's own kind of array, the same pairs
+            assert all(isinstance(x, np.ndarray if m.ops.name == "numpy" else torch.Tensor) for x in arrays), name
+            assert all(np.array_equal(np.asarray(x), y.numpy()) for x, y in zip(arrays, m.step_removed())), name
         if after is far:
             assert not reference.step_cut.any() and not reference.step_removed()[0].numel()
     assert int(reference.cut_count[0].sum()) > 100 and int(reference.torn_count[1].sum()) > 0  # the walk did cut, and tear

@@ -515,7 +515,7 @@ class CataractIncisionEnv(BaseEnv):
         eye's surface."""
 
         def read():
-            raw = self.agent.tcp.pose.raw_pose  # ~80 us on the CPU, more than the rest
+            raw = self.agent.tcp_raw_pose
             return raw, self.eye.surface_distance_m(self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE, raw))
 
         return self._per_pose("tool", read)
@@ -713,12 +713,13 @@ class CataractIncisionEnv(BaseEnv):
         in_chamber = under & (z < posterior) & (v(distance)[:, 0] < 0)  # the edge's first point is the tip
         return in_cornea, ops.astype(ops.where(in_chamber, posterior - z, 0.0), ops.float32)
 
-    def _update_incision(self, env: torch.Tensor, ids: torch.Tensor) -> None:
-        """After the tissue step, which removed voxels ``(env, ids)``: re-measure changed wounds, latch the
-        opening, check the technique rules. On NumPy views of the state on the CPU (see :meth:`evaluate`)."""
+    def _update_incision(self, env, ids) -> None:
+        """After the tissue step, which removed voxels ``(env, ids)`` (arrays of ``self._ops``): re-measure changed
+        wounds, latch the opening, check the technique rules. On NumPy views of the state on the CPU (see
+        :meth:`evaluate`)."""
         t, ops, v = self.tissue, self._ops, self._ops.view
         opened, new_flags = v(self._opened), v(self._new_flags)  # updated in place, through the views
-        if ids.numel():
+        if len(ids):
             self._measure_wound(self._add_wound(env, ids))
         elif not self.gpu_sim_enabled and not opened.any() and (v(self._tool_state()[1]) > 0).all():
             # Nothing removed and the whole edge outside the eye before any opening: no measure or rule can change.
@@ -755,7 +756,7 @@ class CataractIncisionEnv(BaseEnv):
 
     def _before_control_step(self):
         if self.tissue is not None:
-            self._tcp_before = self.agent.tcp_pose.raw_pose.clone()
+            self._tcp_before = self.agent.tcp_raw_pose.clone()
 
     def _after_control_step(self):
         self._pose_cache = {}  # the physics moved the tool
@@ -763,10 +764,10 @@ class CataractIncisionEnv(BaseEnv):
             if self.gpu_sim_enabled:
                 self.scene._gpu_fetch_all()  # ManiSkill fetches only after this hook
             self.tissue.step(self._tcp_before, self._tool_state()[0])
-            env, ids = self.tissue.step_removed()
+            env, ids = (self._array(x) for x in self.tissue.step_removed_arrays())
             self._update_incision(env, ids)
-            if self._render_device is not None and ids.numel():
-                self._unpainted.append((env, ids))
+            if self._render_device is not None and len(ids):
+                self._unpainted.append((torch.as_tensor(env), torch.as_tensor(ids)))
 
     def get_state_dict(self):
         # Without dynamic actors ManiSkill returns an empty "actors" group, which trajectory files drop (and

@@ -326,13 +326,17 @@ class TissueModel:
         a["cut_count"] += a["step_cut"]
         a["torn_count"] += a["step_torn"]
 
-    @single_threaded_on_cpu
     def step_removed(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(env, id) of every voxel the last step removed, cut or torn."""
-        if not self._step_removed:
-            empty = torch.zeros(0, dtype=torch.int64, device=self.device)
-            return empty, empty
-        bit = self.ops.tensor(self.ops.cat(self._step_removed))
+        """(env, id) int64 of every voxel the last step removed, cut or torn."""
+        env, ids = self.step_removed_arrays()
+        return self.ops.tensor(env), self.ops.tensor(ids)
+
+    @single_threaded_on_cpu
+    def step_removed_arrays(self):
+        """:meth:`step_removed` as arrays of ``self.ops`` (NumPy on the CPU's compiled and NumPy steps, torch
+        otherwise): what the task reads every step, without a round trip through torch."""
+        ops = self.ops
+        bit = ops.cat(self._step_removed) if self._step_removed else ops.view(torch.zeros(0, dtype=torch.int64, device=self.device))
         env = bit // self._bits_per_env
         return env, bit - env * self._bits_per_env
 

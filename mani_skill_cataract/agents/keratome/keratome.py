@@ -147,11 +147,22 @@ class Keratome(BaseAgent):
     @property
     def tcp_pose(self) -> Pose:
         """World pose of the blade tip (batched)."""
-        return self.tcp.pose
+        return Pose.create(self.tcp_raw_pose)
+
+    @property
+    def tcp_raw_pose(self) -> torch.Tensor:
+        """(num_envs, 7) float32 world p + wxyz q of the blade tip, equal to ``tcp.pose.raw_pose``.
+
+        On the CPU sim it is read straight from the link's entities: ManiSkill's ``Link.pose`` builds it through
+        Python lists there at about 5x the cost, and the task reads the tip twice per step."""
+        if self.scene.gpu_sim_enabled:
+            return self.tcp.pose.raw_pose
+        poses = [obj.entity_pose for obj in self.tcp._objs]
+        return torch.from_numpy(np.stack([np.concatenate([pose.p, pose.q]) for pose in poses]).astype(np.float32, copy=False))
 
     @property
     def tcp_pos(self) -> torch.Tensor:
-        return self.tcp.pose.p
+        return self.tcp_raw_pose[:, :3]
 
     def sharp_edge_points_world(self, n_per_edge: int, tcp_raw_pose: torch.Tensor | None = None) -> torch.Tensor:
         """(num_envs, 2 * n_per_edge - 1, 3) world positions of points along the sharp edges (tip first).
@@ -162,7 +173,7 @@ class Keratome(BaseAgent):
         if pts is None:  # once per sampling: no host-to-device copy every step
             pts = torch.as_tensor(self.blade.sharp_edge_points(n_per_edge), dtype=torch.float32, device=self.device)
             self._sharp_points_local[n_per_edge] = pts
-        raw = self.tcp.pose.raw_pose if tcp_raw_pose is None else tcp_raw_pose
+        raw = self.tcp_raw_pose if tcp_raw_pose is None else tcp_raw_pose
         # The rotation in float64: its product form would lose digits to TF32 matmuls on CUDA, where enabled.
         rot_t = quat_to_matrices(raw[:, 3:].to(torch.float64))[:, 1].to(raw.dtype)
         return raw[:, None, :3] + pts[None] @ rot_t  # p + R x, row-wise
