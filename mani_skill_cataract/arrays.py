@@ -183,7 +183,14 @@ class NumpyOps:
 
     @staticmethod
     def view(t: torch.Tensor) -> np.ndarray:
-        return t.numpy()
+        """The tensor's memory as an ndarray, made once per tensor and kept on it: the task views the same state
+        tensors dozens of times a step, and ``Tensor.numpy()`` costs four times this lookup. A copy or a pickle
+        of the tensor carries the kept array along, a copy of the old memory: the data pointer tells, and the
+        view is made anew. (Nothing here changes a tensor's shape or storage in place, which it would not see.)"""
+        kept, ptr = t.__dict__.get("_numpy_view"), t.data_ptr()
+        if kept is None or kept[0] != ptr:
+            kept = t._numpy_view = (ptr, t.numpy())
+        return kept[1]
 
     @staticmethod
     def tensor(a: np.ndarray) -> torch.Tensor:
