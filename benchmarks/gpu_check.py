@@ -7,13 +7,14 @@
    partial reset (``env_idx=[1, 3, 4, 13]``) changes only those environments' tool poses; writes the top
    images of the first 4 environments to ``<out>/top_env<i>.png``.
 2. The same cut on CPU and CUDA: the reference surgeon's actions, recorded on the CPU sim, replayed on
-   ``physx_cuda``; prints how many voxels the two removed and how many differ.
+   ``physx_cuda``; prints how many voxels the two removed and how many differ (a check: none may differ).
 3. ``num_envs=16`` with wounds: the reference surgeon cuts in every env; a partial reset of ``[1, 3, 4, 13]`` clears
    exactly those envs' cut state and wound measures and keeps the others'.
 4. Throughput of the complete task (default voxel size, dense reward) at each ``--bench-envs`` count, state and
-   rgb obs (env-steps/s summed over environments, random actions), and peak GPU memory.
+   rgb obs (env-steps/s summed over environments, random actions), and GPU memory: torch's peak allocation (the
+   task's tensors) and the device's memory in use at the end of the run (PhysX and the renderer included).
 
-Exits non-zero if a check fails.
+Every check runs even when an earlier one fails; exits non-zero if any failed.
 """
 from __future__ import annotations
 
@@ -84,6 +85,7 @@ def check_cpu_cuda_cut(steps: int) -> None:
     differ = count(cpu_removed ^ gpu_removed)
     print(f"same cut on CPU and CUDA: {count(cpu_removed)} vs {count(gpu_removed)} voxels removed, {differ} differ")
     env.close()
+    assert differ == 0 and count(cpu_removed) > 0, f"CPU and CUDA cut differently: {differ} voxels differ"
 
 
 def check_partial_reset_of_wounds(num_envs: int, steps: int) -> None:
@@ -110,13 +112,14 @@ def check_partial_reset_of_wounds(num_envs: int, steps: int) -> None:
     env.close()
 
 
-def throughput(num_envs: int, steps: int, stage: str, obs_mode: str = "rgb") -> tuple[float, float]:
-    """(env-steps/s, peak GPU memory GiB) of the complete task with random actions."""
+def throughput(num_envs: int, steps: int, stage: str, obs_mode: str = "rgb") -> tuple[float, float, float]:
+    """(env-steps/s, torch's peak GPU allocation GiB, the device's memory in use GiB) of the complete task with
+    random actions."""
     torch.cuda.reset_peak_memory_stats()
     env = gym.make("CataractIncision-v1", num_envs=num_envs, sim_backend="physx_cuda", obs_mode=obs_mode, stage=stage,
                    reward_mode="dense")
     env.reset(seed=0)
-    action = torch.zeros((num_envs,) + env.single_action_space.shape, device=env.unwrapped.device)
+    action = torch.zeros((num_envs,) + env.unwrapped.single_action_space.shape, device=env.unwrapped.device)
     for _ in range(5):
         env.step(action)
     torch.cuda.synchronize()
@@ -125,8 +128,9 @@ def throughput(num_envs: int, steps: int, stage: str, obs_mode: str = "rgb") -> 
         env.step(torch.rand_like(action) * 2 - 1)
     torch.cuda.synchronize()
     sps = num_envs * steps / (time.perf_counter() - start)
+    free, total = torch.cuda.mem_get_info()
     env.close()
-    return sps, torch.cuda.max_memory_allocated() / 2**30
+    return sps, torch.cuda.max_memory_allocated() / 2**30, (total - free) / 2**30
 
 
 def main() -> None:
@@ -139,14 +143,23 @@ def main() -> None:
     if not torch.cuda.is_available():
         raise SystemExit("gpu_check needs a CUDA device")
     print(f"device: {torch.cuda.get_device_name()}")
-    check_batch(args.num_envs, args.out)
-    check_cpu_cuda_cut(200)
-    check_partial_reset_of_wounds(args.num_envs, 200)
+    failed = []
+    checks = [("batch", lambda: check_batch(args.num_envs, args.out)), ("cpu-cuda cut", lambda: check_cpu_cuda_cut(200)),
+              ("partial reset of wounds", lambda: check_partial_reset_of_wounds(args.num_envs, 200))]
+    for name, check in checks:
+        try:
+            check()
+        except Exception as error:  # report and go on: one GPU session has to learn all it can
+            print(f"FAILED {name}: {type(error).__name__}: {error}")
+            failed.append(name)
     for n in args.bench_envs:
         for stage in ("low_poly", "high_poly"):
             for obs_mode in ("state", "rgb"):
-                sps, gib = throughput(n, args.steps, stage, obs_mode)
-                print(f"{stage} {obs_mode}: {sps:.0f} env-steps/s at {n} envs, peak GPU memory {gib:.2f} GiB")
+                sps, peak, used = throughput(n, args.steps, stage, obs_mode)
+                print(f"{stage} {obs_mode}: {sps:.0f} env-steps/s at {n} envs; GPU memory: torch peak {peak:.2f} GiB, "
+                      f"device in use {used:.2f} GiB")
+    if failed:
+        raise SystemExit(f"failed: {', '.join(failed)}")
 
 
 if __name__ == "__main__":

@@ -96,6 +96,35 @@ def test_the_surgeon_needs_the_delta_pose_control_mode():
         env.close()
 
 
+def test_an_env_reset_alone_is_planned_again_and_the_others_go_on(env_for):
+    """Parallel envs auto-reset on their own: the surgeon plans again exactly the envs whose step count fell
+    (here one CPU env, reset mid-incision through a partial reset), and starts their approach over."""
+    env = env_for("high_poly", target_sector=1)
+    env.reset(seed=0)
+    surgeon = ReferenceSurgeon(env)
+    env.step(surgeon.act())
+    while surgeon.phase_names() == ["approach"]:
+        env.step(surgeon.act())
+    for _ in range(5):
+        env.step(surgeon.act())
+    assert surgeon.phase_names() != ["approach"] and int(env.unwrapped.elapsed_steps[0]) < 150
+    plan = surgeon.plan
+    surgeon._replan(torch.tensor([False]))  # no env restarted: plan and phase kept
+    assert surgeon.phase_names() != ["approach"] and torch.equal(surgeon.plan.entry, plan.entry)
+    plans = []
+    surgeon.reset = lambda *a, _reset=surgeon.reset, **k: plans.append(_reset(*a, **k)) or plans[-1]
+    env.step(surgeon.act())
+    assert not plans  # a step on: no new plan
+    env.unwrapped.reset(options=dict(env_idx=torch.tensor([0])))
+    action = surgeon.act()  # the step count fell: this env is planned again
+    assert len(plans) == 1 and torch.equal(plans[0].entry, plan.entry) and torch.isfinite(action).all()  # same eye
+    assert surgeon.phase_names() == ["approach"]  # the tool went back to its rest pose: the approach starts over
+    while surgeon.phase_names() == ["approach"]:
+        env.step(surgeon.act())
+    surgeon._replan(torch.tensor([True]))  # the rows' merge, as for one of many envs
+    assert surgeon.phase_names() == ["approach"] and torch.equal(surgeon.plan.entry, plan.entry)
+
+
 def _bad(env_for, name, stage="high_poly"):
     env = env_for(stage, target_sector=1)
     result = run_episode(env, 5, SurgeonParams(seed=5, **BAD_INCISIONS[name]))

@@ -157,3 +157,20 @@ def test_with_state_obs_the_wound_is_painted_when_something_renders(env):
     assert u._unpainted
     assert (state.render() != clean_view).any() and not u._unpainted
     state.close()
+
+
+def test_a_state_env_without_render_mode_builds_no_wound_tiles_and_says_so_when_it_renders():
+    """16 actors and textures per env are built only where images are made (thousands of state envs on a GPU
+    need none); an image asked of such an env anyway warns that it shows no wound."""
+    state = gym.make(ENV_ID, obs_mode="state", control_mode="pd_ee_delta_pose")
+    u = state.unwrapped
+    assert u._wound_painter is None and not any(k.startswith("wound/") for k in u.segmentation_ids)
+    _cut(state)
+    assert int(u.tissue.cut_count.sum()) > 0  # the model cuts as in any env
+    with pytest.warns(UserWarning, match="draws no wound"):
+        images = u.get_sensor_images()
+    assert images["top"]["rgb"].shape == (1, 128, 128, 3)
+    state.close()
+    drawn = gym.make(ENV_ID, obs_mode="rgb", control_mode="pd_ee_delta_pose").unwrapped
+    assert drawn._wound_painter is not None and sum(k.startswith("wound/") for k in drawn.segmentation_ids) == 16
+    drawn.close()

@@ -69,6 +69,7 @@ cornea so far; ``perforations``; ``blade_angle_deg``: blade plane to iris plane 
 from __future__ import annotations
 
 import math
+import warnings
 from types import MappingProxyType
 from typing import Any, Mapping
 
@@ -221,6 +222,10 @@ class CataractIncisionEnv(BaseEnv):
         self._view_target = np.array([0.0, 0.0, float(Eye([self.default_eye_params]).apex_m[0, 2]) - 1.5e-3])
         render_backend = select_render_backend(render_backend)
         obs_mode = kwargs.get("obs_mode") or (args[1] if len(args) > 1 else None)
+        # The wound's tiles (16 actors and textures per env) only where images are made: sensor obs or render().
+        self._draws_wound = _needs_rendering(obs_mode) or (kwargs.get("render_mode") or (args[4] if len(args) > 4 else None)) is not None
+        self._wound_painter: WoundPainter | None = None
+        self._warned_undrawn = False
         if render_backend == "none" and _needs_rendering(obs_mode):
             raise ValueError(
                 f"render_backend='none' cannot serve obs_mode={obs_mode!r}; use a state obs mode ('state', "
@@ -238,8 +243,11 @@ class CataractIncisionEnv(BaseEnv):
     # ---------------------------------------------------------------------------------------------- config
     @property
     def _default_sim_config(self):
-        # The tool is position driven and nothing collides: gravity only biases the drives.
-        return SimConfig(sim_freq=100, control_freq=20, scene_config=SceneConfig(gravity=np.zeros(3)))
+        # The tool is position driven and nothing collides: gravity only biases the drives. On the GPU the
+        # sub-scenes sit side by side in one float32 world: ManiSkill's 5 m spacing would put 1024 envs up to
+        # 80 m out, where float32 resolves 8 um (the voxels are 10-50 um); 0.15 m keeps the drapes apart and
+        # 4096 envs within 5 m (0.5 um).
+        return SimConfig(sim_freq=100, control_freq=20, spacing=0.15, scene_config=SceneConfig(gravity=np.zeros(3)))
 
     def _camera_pose(self, view: str) -> sapien.Pose:
         target = self._view_target
@@ -306,7 +314,7 @@ class CataractIncisionEnv(BaseEnv):
             grid = grid_for_eye(params[0], self.voxel_size_m, device=self.device, cache=not self.randomize_anatomy)
             self.tissue = TissueModel(grid, self.agent.blade, self.num_envs, self.device, self.tear_threshold_m3)
             self._allocate_task_state()
-            if self._render_device is not None:
+            if self._render_device is not None and self._draws_wound:
                 self._build_wound_tiles(params[0], grid)
         if self.render_mode is not None and not self.gpu_sim_enabled:
             # Hidden from the sensors (their shader cannot blend); shown to people. On the GPU, ManiSkill hides
@@ -367,7 +375,14 @@ class CataractIncisionEnv(BaseEnv):
         """Paint what steps removed since the last paint. Steps only queue it and every render path paints first
         (:meth:`_get_obs_sensor_data`, :meth:`render_human`, :meth:`render_rgb_array`, :meth:`render_all`), so an
         env that steps with state obs and renders now and then does not paint and upload textures every step."""
-        if self.tissue is None or self._render_device is None or not self._unpainted:
+        if self._wound_painter is None:
+            if self.tissue is not None and self._render_device is not None and not self._warned_undrawn:
+                warnings.warn(
+                    "this env was made with a state obs mode and no render_mode, so it draws no wound: its images show "
+                    "the eye uncut; give it a render_mode or a visual obs mode to see the wound", stacklevel=3)
+                self._warned_undrawn = True
+            return
+        if not self._unpainted:
             return
         env, ids = (torch.cat(x) for x in zip(*self._unpainted))
         self._unpainted = []
@@ -392,7 +407,7 @@ class CataractIncisionEnv(BaseEnv):
 
     def _repaint_wound(self, envs) -> None:
         """Repaint environments from their whole cut state (after a reset or a state restore)."""
-        if self.tissue is None or self._render_device is None:
+        if self._wound_painter is None:
             return
         self._paint_wound()  # the queue's other envs; these are repainted whole below
         for env in envs:
@@ -766,7 +781,7 @@ class CataractIncisionEnv(BaseEnv):
             self.tissue.step(self._tcp_before, self._tool_state()[0])
             env, ids = (self._array(x) for x in self.tissue.step_removed_arrays())
             self._update_incision(env, ids)
-            if self._render_device is not None and len(ids):
+            if self._wound_painter is not None and len(ids):
                 self._unpainted.append((torch.as_tensor(env), torch.as_tensor(ids)))
 
     def get_state_dict(self):

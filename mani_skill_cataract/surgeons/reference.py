@@ -40,7 +40,7 @@ high_poly [--randomize-anatomy] [--blade-width-mm 2.75]`` prints a sector x stag
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -391,6 +391,7 @@ class ReferenceSurgeon:
         self.plan: IncisionPlan | None = None
         self.phase: torch.Tensor | None = None
         self._fresh = False
+        self._elapsed: torch.Tensor | None = None  # the envs' step counts at the last act
 
     @property
     def num_envs(self) -> int:
@@ -409,8 +410,17 @@ class ReferenceSurgeon:
         geo = build_geometry(u.eye.params, dtype=torch.float64)  # float64 on the CPU: the planner's precision
         self.plan = plan_incision(geo, self.blade, phi, p, u.technique_rules)
         self.phase = torch.full((self.num_envs,), APPROACH, dtype=torch.int64)
-        self._fresh = True
+        self._fresh, self._elapsed = True, u.elapsed_steps.detach().to("cpu", copy=True)  # (ManiSkill counts in place)
         return self.plan
+
+    def _replan(self, rows: torch.Tensor) -> None:
+        """Plan again for the envs ``rows`` (B,) bool alone, which began new episodes; the others go on."""
+        plan, phase = self.plan, self.phase
+        new = self.reset()
+        expand = lambda x: rows.reshape(-1, *[1] * (x.dim() - 1))  # noqa: E731
+        self.plan = IncisionPlan(**{f.name: torch.where(expand(getattr(new, f.name)), getattr(new, f.name), getattr(plan, f.name))
+                                    for f in fields(IncisionPlan)})
+        self.phase = torch.where(rows, self.phase, phase)
 
     @property
     def done(self) -> torch.Tensor:
@@ -422,11 +432,15 @@ class ReferenceSurgeon:
 
     def act(self) -> torch.Tensor:
         """(num_envs, 6) normalised ``pd_ee_delta_pose`` action for the current state."""
-        # A new episode (the env is at step 0 and this plan was made earlier): plan again.
-        if self.plan is None or (int(self.env.unwrapped.elapsed_steps.max()) == 0 and not self._fresh):
-            self.reset()
-        self._fresh = False
+        # A new episode (the env is at step 0 and this plan was made earlier): plan again; envs whose step count
+        # fell since the last act were reset alone (a partial reset, or parallel envs' auto-reset): plan those.
         u = self.env.unwrapped
+        elapsed = u.elapsed_steps.detach().to("cpu", copy=True)
+        if self.plan is None or (int(elapsed.max()) == 0 and not self._fresh):
+            self.reset()
+        elif bool((elapsed < self._elapsed).any()):
+            self._replan(elapsed < self._elapsed)
+        self._fresh, self._elapsed = False, elapsed
         pose = u.agent.tcp_pose
         p = pose.p.detach().to("cpu", torch.float64)
         rot = quaternion_to_matrix(pose.q.detach().to("cpu", torch.float64))

@@ -30,7 +30,7 @@ for _t, _c in {
 }.items():
     WOUND_RGBA[int(_t)] = (*_c, 255)
 # When voxels of several tissues lie under one texel, the one drawn is the most telling: blood over the rest.
-PRIORITY = np.zeros(256, dtype=np.int64)
+PRIORITY = np.zeros(256, dtype=np.uint8)
 for _rank, _t in enumerate([Tissue.LENS, Tissue.LENS_CAPSULE, Tissue.IRIS, Tissue.CORNEA_ENDOTHELIUM, Tissue.CORNEA_STROMA,
                             Tissue.CORNEA_BOWMAN, Tissue.CORNEA_EPITHELIUM, Tissue.OPTIC_NERVE, Tissue.SCLERA,
                             Tissue.LIMBUS, Tissue.VEIN, Tissue.ARTERY], start=1):
@@ -76,7 +76,7 @@ class WoundPainter:
         self.lo, self.size = tile_bounds(grid)
         T = TEXELS_PER_TILE
         self.images = np.zeros((num_envs, TILES, TILES, T, T, 4), dtype=np.uint8)
-        self.rank = np.zeros((num_envs, TILES, TILES, T, T), dtype=np.int64)
+        self.rank = np.zeros((num_envs, TILES, TILES, T, T), dtype=np.uint8)  # PRIORITY of each texel's voxel
 
     def painted_tiles(self, env: int) -> set[tuple[int, int]]:
         """Tiles of one env that hold any wound."""

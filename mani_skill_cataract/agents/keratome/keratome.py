@@ -174,9 +174,9 @@ class Keratome(BaseAgent):
             pts = torch.as_tensor(self.blade.sharp_edge_points(n_per_edge), dtype=torch.float32, device=self.device)
             self._sharp_points_local[n_per_edge] = pts
         raw = self.tcp_raw_pose if tcp_raw_pose is None else tcp_raw_pose
-        # The rotation in float64: its product form would lose digits to TF32 matmuls on CUDA, where enabled.
-        rot_t = quat_to_matrices(raw[:, 3:].to(torch.float64))[:, 1].to(raw.dtype)
-        return raw[:, None, :3] + pts[None] @ rot_t  # p + R x, row-wise
+        # In float64: a float32 matmul would lose micrometres to TF32 on CUDA, where enabled.
+        rot_t = quat_to_matrices(raw[:, 3:].to(torch.float64))[:, 1]
+        return raw[:, None, :3] + (pts[None].to(torch.float64) @ rot_t).to(raw.dtype)  # p + R x, row-wise
 
 
 @register_agent()
