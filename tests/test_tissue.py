@@ -231,6 +231,25 @@ def test_the_compiled_numpy_and_torch_steps_cut_and_tear_the_same_voxels():
     assert int(reference.cut_count[0].sum()) > 100 and int(reference.torn_count[1].sum()) > 0  # the walk did cut, and tear
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_an_envs_cut_does_not_depend_on_the_other_envs_of_its_batch(backend):
+    """Each env sweeps in its own substeps: env 0 beside an env that moves and turns fast cuts exactly what it
+    cuts alone (with a shared count, the fast env's finer substeps moved some of env 0's cut voxels)."""
+    grid = slab_grid(0.05 * MM)
+    alone, batched = TissueModel(grid, BLADE, 1, backend=backend), TissueModel(grid, BLADE, 2, backend=backend)
+    walk = _random_walk(20, seed=3)
+    fast_turn = rotation_vector_to_quaternion(torch.tensor([[0.0, 0.0, math.radians(2.0)]], dtype=torch.float64))
+    for before, after in walk:
+        fast = after[1:].clone()
+        fast[:, :3] = before[1:, :3] + 2.0 * (after[1:, :3] - before[1:, :3])  # twice the step, and a turn
+        fast[:, 3:] = quaternion_multiply(fast_turn, after[1:, 3:])
+        alone.step(before[:1], after[:1])
+        batched.step(before, torch.cat([after[:1], fast]))
+        assert torch.equal(batched.removed[:1], alone.removed)
+        assert torch.equal(batched.cut_count[:1], alone.cut_count) and torch.equal(batched.torn_count[:1], alone.torn_count)
+    assert int(alone.cut_count.sum()) > 100 and int(batched.cut_count[1].sum()) > 0
+
+
 def test_a_copied_model_steps_its_own_state():
     """The step works on array views of the state tensors: a copy (or a pickle) must view its own."""
     grid = slab_grid(0.05 * MM)

@@ -96,7 +96,7 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
         stress[:] = 0.0
     # Nowhere near: no edge point moves farther than the tip's shift plus the turn times the edge's reach, so the
     # step is a no-op unless the edges' triangle (tip, shoulders) at either pose comes that near the box.
-    half_turn = np.empty(n_env)
+    half_turn, env_reach = np.empty(n_env), np.empty(n_env)
     reach = 0.0
     for b in range(n_env):
         dot = 0.0
@@ -107,7 +107,8 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
         for i in range(3):
             s = pose_after[b, i] - pose_before[b, i]
             d += s * s
-        reach = max(reach, math.sqrt(d) + half_turn[b] * (2 * edge_reach))
+        env_reach[b] = math.sqrt(d) + half_turn[b] * (2 * edge_reach)
+        reach = max(reach, env_reach[b])
     margin = reach + h
     r = np.empty((3, 3))
     near = False
@@ -125,10 +126,7 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
     if not near:
         return -1, np.empty(0, np.int64)
 
-    substeps = max(1, int(math.ceil(reach / (h / 2))))
-    fractions = np.empty(substeps + 1)
-    for s in range(substeps + 1):  # as the batched step's, s / substeps
-        fractions[s] = s / substeps
+    substeps = max(1, int(math.ceil(reach / (h / 2))))  # the most any env takes
     cut_bits, torn_bits = np.empty(n_env * substeps * n_edge, np.int64), np.empty(n_env * n_blunt, np.int64)
     n_cut = n_torn = 0
     prev, cur = np.empty((n_edge, 3)), np.empty((n_edge, 3))
@@ -153,11 +151,13 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
                 q1[i] = -q1[i]
         theta = half_turn[b]
         sin_theta = math.sin(theta)
-        # Cuts: the edges swept in substeps of at most half a voxel.
+        # Cuts: the edges swept in substeps of at most half a voxel, the env's own count of them (as the batched
+        # step's fractions, s / that count).
+        env_substeps = max(1, int(math.ceil(env_reach[b] / (h / 2))))
         last_keys[:] = -2
         n_lookup = 0
-        for s in range(substeps + 1):
-            t = fractions[s]
+        for s in range(env_substeps + 1):
+            t = s / env_substeps
             w0, w1 = 1.0 - t, t
             if sin_theta >= 1e-9:
                 w0, w1 = math.sin(w0 * theta) / sin_theta, math.sin(w1 * theta) / sin_theta

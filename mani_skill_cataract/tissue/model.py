@@ -105,7 +105,7 @@ def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.
 def slerp(ops, q, dot, theta, weights, flip):
     """Spherical interpolation of the (B, 2, 4) quaternion pairs ``q`` -> (B, S, 4), given their (B,) dot
     products, their (B,) half-angles ``acos(|dot|)``, the fractions of each, ``stack([1 - t, t])`` as
-    (1, 2, S, 1), and ``[[1], [-1]]``; ``ops``: the arrays' backend."""
+    (B, 2, S, 1), and ``[[1], [-1]]``; ``ops``: the arrays' backend."""
     q = q * ops.where(dot[:, None, None] < 0, flip, 1.0)  # the shorter way round
     theta = theta[:, None, None, None]  # (B, 1, 1, 1)
     sin = ops.sin(theta)
@@ -150,7 +150,7 @@ class TissueModel:
         # handled as one int64, ``bit << LABEL_BITS | label``.
         self._bits_per_env = 32 * grid.state_words
         self._make_step_arrays()
-        self._fractions: dict[int, tuple] = {}
+        self._fractions: dict[int, object] = {}  # 0..S as float64, by substep count S
         self._step_removed: list = []  # the bits each removal of the last step removed, in the step's backend
         # Only step() writes the step counts and stress (reset and state restores zero them): they are zeroed at
         # the next step only if the last one wrote them.
@@ -266,7 +266,8 @@ class TissueModel:
         shift = (p[:, 1] - p[:, 0])[:, None, :, None]  # (B, 1, 3, 1), as the substeps' positions below
         dot = (q[:, 0] * q[:, 1]).sum(-1)
         half_turn = ops.arccos(ops.clip(abs(dot), hi=1.0))
-        reach = (ops.norm(p[:, 1] - p[:, 0]) + half_turn * (2 * self._edge_reach)).max()  # 2 x: exact
+        env_reach = ops.norm(p[:, 1] - p[:, 0]) + half_turn * (2 * self._edge_reach)  # (B,); 2 x: exact
+        reach = env_reach.max()
         corners = p[:, :, None] + a["corners"] @ quat_to_matrices(q, a["quat_coef"], a["eye"])[:, :, 1]  # (B, 2, 3, 3)
         margin = reach + h
         near = ((ops.amax(corners, 2) >= a["box_lo"] - margin) & (ops.amin(corners, 2) <= a["box_hi"] + margin)).all(-1).any()
@@ -275,11 +276,15 @@ class TissueModel:
             return
         self._step_written = True
         substeps = max(1, int(math.ceil(reach / (h / 2))))
+        # Each env sweeps in its own substeps, s / its count, divided (as the compiled step does; linspace rounds
+        # some differently), and holds its last pose for the rest of the batch's: so a cut does not depend on the
+        # other envs of the batch. Held poses do not move: they cut nothing.
         if substeps not in self._fractions:
-            # s / substeps, divided (as the compiled step does; linspace rounds some differently)
-            t = torch.arange(substeps + 1, dtype=torch.float64, device=self.device) / substeps
-            self._fractions[substeps] = (ops.view(t[None, :, None, None]), ops.view(torch.stack([1 - t, t])[None, :, :, None]))
-        t, weights = self._fractions[substeps]
+            self._fractions[substeps] = ops.view(torch.arange(substeps + 1, dtype=torch.float64, device=self.device))
+        env_substeps = ops.clip(-ops.floor(-env_reach / (h / 2)), lo=1.0)  # (B,) ceil, at least one
+        t = ops.clip(self._fractions[substeps][None] / env_substeps[:, None], hi=1.0)  # (B, S+1)
+        weights = ops.stack([1 - t, t], 1)[..., None]  # (B, 2, S+1, 1)
+        t = t[:, :, None, None]
         rot = quat_to_matrices(slerp(ops, q, dot, half_turn, weights, a["flip"]), a["quat_coef"], a["eye"])  # (B, S+1, 2, 3, 3)
         # Points as columns (..., 3, K): the arithmetic runs along the edge, not in loops of 3.
         pts = (p[:, :1, :, None] + t * shift) + rot[:, :, 0] @ a["edge_t"]  # (B, S+1, 3, K)
