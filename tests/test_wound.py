@@ -190,21 +190,6 @@ def test_specks_beside_an_opening_are_not_perforations():
     assert count_openings(np.zeros((0, 2), dtype=np.int64), h) == 0
 
 
-def test_openings_of_many_rows_are_counted_as_each_row_alone():
-    """One labelling for all environments: each row's count is its own (rows without columns count 0)."""
-    h = 0.05e-3
-    square = np.argwhere(np.ones((6, 6), dtype=bool))
-    rows = {0: square + 10, 2: np.vstack([square, square + [0, 9]]) + 100, 3: np.vstack([square, [[40, 40]]]),
-            4: np.vstack([square, square + [9, 9], square + [30, 0]]) + 5}
-    columns = np.vstack(list(rows.values()))
-    row = np.concatenate([[r] * len(c) for r, c in rows.items()])
-    order = np.random.default_rng(0).permutation(len(row))  # any order
-    counts = count_openings(columns[order], h, row[order], 6)
-    assert counts.dtype == np.int64 and counts.tolist() == [1, 0, 2, 1, 3, 0]
-    assert counts.tolist() == [count_openings(rows[r], h) if r in rows else 0 for r in range(6)]
-    assert count_openings(np.zeros((0, 2), dtype=np.int64), h, np.zeros(0, dtype=np.int64), 3).tolist() == [0, 0, 0]
-
-
 @pytest.mark.parametrize("n", [0, 1, 500])
 def test_an_opening_measures_the_same_from_numpy_and_torch(n):
     """On the CPU the env measures openings on NumPy arrays, on CUDA on torch: same centres and widths, NaN for

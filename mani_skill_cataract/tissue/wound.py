@@ -37,9 +37,8 @@ Widths and centres are NaN (and the tunnel length NaN until both openings exist)
 such opening yet. All outputs are float32 (perforations int64) on the model's device. The removed-voxel counts
 per tissue are the model's ``cut_count + torn_count``; they are not repeated here.
 
-Everything is batched (torch, or NumPy as the env's bookkeeping on the CPU) except the connected-components step,
-which runs on the CPU with :func:`scipy.ndimage.label`, once for all environments: over one dense box that holds
-each environment's internal-opening columns in a slice of its own.
+Everything is batched torch except the connected-components step, which runs on the CPU with
+:func:`scipy.ndimage.label` over a dense box of each environment's internal-opening columns.
 """
 from __future__ import annotations
 
@@ -77,39 +76,26 @@ def _opening(centres, env, num_envs: int, h: float):
     return ops.where(some[:, None], mean, _NAN), width
 
 
-def count_openings(columns: np.ndarray, voxel_size_m: float, row: np.ndarray | None = None, num_rows: int = 1):
+def count_openings(columns: np.ndarray, voxel_size_m: float) -> int:
     """Separate openings among the posterior-surface columns ``columns`` (N, 2) (voxel indices i, j; repeats
-    count once): an int; with ``row`` (N,) in [0, num_rows), the count of each row's columns, (num_rows,) int64.
+    count once).
 
     Openings at most ``PERFORATION_GAP_VOXELS`` columns apart count as one, and specks smaller than
     ``MIN_PERFORATION_AREA_M2`` as none: at a coarse voxel size the blade's plane clips single voxels of the posterior
-    surface's staircase just beside the opening, which are not separate holes in the membrane. The rows are
-    counted together, each in its own slice of one box: a step in which many environments perforate costs one
-    labelling, not one per environment.
+    surface's staircase just beside the opening, which are not separate holes in the membrane.
     """
+    if len(columns) == 0:
+        return 0
     from scipy import ndimage
 
-    rows = np.zeros(len(columns), dtype=np.int64) if row is None else np.asarray(row, dtype=np.int64)
-    counts = np.zeros(num_rows, dtype=np.int64)
-    if len(columns):
-        present = np.unique(rows)  # the rows with columns, each a slice of the box
-        slot = np.searchsorted(present, rows)
-        lo = np.full((len(present), 2), np.iinfo(np.int64).max)
-        np.minimum.at(lo, slot, columns)
-        local = columns - lo[slot] + 1  # a free column around each row's columns: the dilation stays inside
-        box = np.zeros((len(present), *(int(n) + 2 for n in local.max(0))), dtype=bool)
-        box[slot, local[:, 0], local[:, 1]] = True
-        eight = np.zeros((3, 3, 3), dtype=bool)
-        eight[1] = True  # 8-connectivity within a slice, none across slices
-        dilated = ndimage.binary_dilation(box, eight, iterations=math.ceil(PERFORATION_GAP_VOXELS / 2))
-        labels, n = ndimage.label(dilated, structure=eight)
-        cells = labels[box]  # each opening's own columns, not the dilation's
-        sizes = np.bincount(cells, minlength=n + 1)[1:]
-        owner = np.zeros(n + 1, dtype=np.int64)
-        owner[cells] = np.nonzero(box)[0]  # the slice of each opening
-        min_columns = max(1, math.ceil(MIN_PERFORATION_AREA_M2 / voxel_size_m**2 - 1e-9))
-        counts[present] = np.bincount(owner[1:][sizes >= min_columns], minlength=len(present))
-    return int(counts[0]) if row is None else counts
+    local = columns - columns.min(0) + 1
+    box = np.zeros(tuple(int(n) for n in local.max(0) + 2), dtype=bool)
+    box[local[:, 0], local[:, 1]] = True
+    eight = np.ones((3, 3), dtype=bool)
+    labels, n = ndimage.label(ndimage.binary_dilation(box, eight, iterations=math.ceil(PERFORATION_GAP_VOXELS / 2)), structure=eight)
+    sizes = np.bincount(labels[box], minlength=n + 1)[1:]  # each opening's own columns, not the dilation's
+    min_columns = max(1, math.ceil(MIN_PERFORATION_AREA_M2 / voxel_size_m**2 - 1e-9))
+    return int((sizes >= min_columns).sum())
 
 
 @functools.lru_cache(maxsize=None)
@@ -156,8 +142,14 @@ def measure_opening(grid, name: str, env: torch.Tensor, ijk: torch.Tensor, num_r
     centre, width = _opening(grid.index_centers(ijk), env, num_rows, h)
     out = {f"{name}_center_m": centre, f"{name}_width_m": ops.astype(width, ops.float32)}
     if name == "internal":
-        # The posterior surface is a height field over the columns: count components of its columns.
-        perforations = count_openings(ops.to_numpy(ijk[:, :2]), h, ops.to_numpy(env), num_rows)
+        perforations = np.zeros(num_rows, dtype=np.int64)
+        if len(env):
+            order = ops.argsort_stable(env)
+            env_np, ijk_np = ops.to_numpy(env[order]), ops.to_numpy(ijk[order])
+            bounds = np.searchsorted(env_np, np.arange(num_rows + 1))
+            for b in np.nonzero(np.diff(bounds))[0]:
+                # The posterior surface is a height field over the columns: count components of its columns.
+                perforations[b] = count_openings(ijk_np[bounds[b] : bounds[b + 1], :2], h)
         out["internal_perforations"] = perforations if ops is NumpyOps else torch.from_numpy(perforations).to(env.device)
     return out
 
