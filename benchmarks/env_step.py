@@ -1,6 +1,6 @@
 """env.step throughput of CataractIncision-v1, as a ratio to a bare scene measured in the same run.
 
-    python benchmarks/env_step.py [--steps 30] [--rounds 5] [--obs-modes state rgb]
+    python benchmarks/env_step.py [--steps 15] [--rounds 20] [--obs-modes state rgb] [--sensor-size 128]
 
 The bare scene ("BareKeratomeScene-v0", defined here) is the same task with the same keratome, cameras,
 lighting and drape (the dark field around the eye) but no eye, all with the tissue model off: what SAPIEN does on this machine for these
@@ -80,6 +80,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--obs-modes", nargs="+", default=["state", "rgb"])
     parser.add_argument("--control-mode", default="pd_ee_delta_pose")
+    parser.add_argument("--sensor-size", type=int, default=None,
+                        help="width and height of the three cameras (default: the env's 128); a small size leaves "
+                             "what rendering costs whatever the pixels (geometry, draws)")
     args = parser.parse_args()
 
     rng = np.random.default_rng(0)
@@ -97,12 +100,15 @@ def main() -> None:
         "task low_poly, surgeon": dict(task, stage="low_poly", surgeon=True),
         "task high_poly, surgeon": dict(task, stage="high_poly", surgeon=True),
     }
-    print(f"CataractIncision-v1 env.step, 1 env, CPU sim, control {args.control_mode}, {args.steps} steps x {args.rounds} rounds")
+    size = f", cameras {args.sensor_size}x{args.sensor_size}" if args.sensor_size else ""
+    print(f"CataractIncision-v1 env.step, 1 env, CPU sim, control {args.control_mode}, {args.steps} steps x {args.rounds} rounds{size}")
     for obs_mode in args.obs_modes:
         drivers = {}
         for name, spec in variants.items():
             spec = dict(spec)
             surgeon = spec.pop("surgeon", False)
+            if args.sensor_size:
+                spec["sensor_configs"] = dict(width=args.sensor_size, height=args.sensor_size)
             env = gym.make(spec.pop("id"), obs_mode=obs_mode, control_mode=args.control_mode, **spec)
             drivers[name] = Driver(env, surgeon, rng)
             drivers[name].steps_per_s(5)  # warm-up: first renders compile shaders

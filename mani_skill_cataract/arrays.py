@@ -10,6 +10,9 @@ are here; operators (``+``, ``@``, ``&``, ``<<``, indexing) are shared.
 """
 from __future__ import annotations
 
+import functools
+import weakref
+
 import numpy as np
 import torch
 
@@ -116,6 +119,16 @@ class TorchOps:
         flat.index_add_(0, idx, values)
 
 
+# NumpyOps.view's views, by the id of their tensor: (weak reference, data pointer, ndarray). Kept off the tensors
+# themselves, which go out in obs and info (pickled, torch.save'd); an entry goes when its tensor does (the
+# ndarray's base is an alias of the storage, not the tensor), before the id can be reused.
+_VIEWS: dict[int, tuple] = {}
+
+
+def _forget_view(key: int, _ref) -> None:
+    _VIEWS.pop(key, None)
+
+
 class NumpyOps:
     """NumPy on views of CPU tensors."""
 
@@ -183,14 +196,12 @@ class NumpyOps:
 
     @staticmethod
     def view(t: torch.Tensor) -> np.ndarray:
-        """The tensor's memory as an ndarray, made once per tensor and kept on it: the task views the same state
-        tensors dozens of times a step, and ``Tensor.numpy()`` costs four times this lookup. A copy or a pickle
-        of the tensor carries the kept array along, a copy of the old memory: the data pointer tells, and the
-        view is made anew. (Nothing here changes a tensor's shape or storage in place, which it would not see.)"""
-        kept, ptr = t.__dict__.get("_numpy_view"), t.data_ptr()
-        if kept is None or kept[0] != ptr:
-            kept = t._numpy_view = (ptr, t.numpy())
-        return kept[1]
+        """The tensor's memory as an ndarray, made once per live tensor: the task views the same state tensors
+        dozens of times a step, and ``Tensor.numpy()`` costs several times this lookup."""
+        kept = _VIEWS.get(id(t))
+        if kept is None or kept[0]() is not t or kept[1] != t.data_ptr():
+            kept = _VIEWS[id(t)] = (weakref.ref(t, functools.partial(_forget_view, id(t))), t.data_ptr(), t.numpy())
+        return kept[2]
 
     @staticmethod
     def tensor(a: np.ndarray) -> torch.Tensor:

@@ -7,23 +7,35 @@ import pickle
 import numpy as np
 import torch
 
+from mani_skill_cataract import arrays
 from mani_skill_cataract.arrays import NumpyOps
 
 
-def test_a_kept_view_follows_the_tensor_and_never_a_copy_of_it():
+def test_a_kept_view_follows_the_tensor_and_never_a_copy_of_it(tmp_path):
     t = torch.zeros(4, dtype=torch.float64)
     view = NumpyOps.view(t)
     assert NumpyOps.view(t) is view and np.shares_memory(view, t.numpy())
     view[1] = 2.0  # writes through, both ways
     t[2] = 3.0
     assert t.tolist() == [0.0, 2.0, 3.0, 0.0] and view.tolist() == t.tolist()
-    # A copy or a pickle carries the kept array along (a copy of the old memory): the view is made anew.
+    # Copies and pickles are tensors of their own, viewed afresh; nothing rides along on the tensor (obs and info
+    # tensors are saved and loaded by users: torch.load's weights_only refuses unknown objects).
+    assert not t.__dict__
     for other in (copy.deepcopy(t), pickle.loads(pickle.dumps(t))):
         assert torch.equal(other, t)
         mine = NumpyOps.view(other)
         assert np.shares_memory(mine, other.numpy()) and not np.shares_memory(mine, view)
         mine[0] = 7.0
         assert other[0].item() == 7.0 and t[0].item() == 0.0
+    torch.save(t, tmp_path / "t.pt")
+    assert torch.equal(torch.load(tmp_path / "t.pt", weights_only=True), t)
+    # A tensor freed takes its view along: a new one at the same id is never handed the old memory.
+    for _ in range(200):
+        fresh = torch.zeros(4, dtype=torch.float64)
+        NumpyOps.view(fresh)[0] = 1.0
+        assert fresh[0].item() == 1.0
+        del fresh
+    assert len(arrays._VIEWS) < 50
 
 
 def test_isin_of_one_value_equals_numpys():

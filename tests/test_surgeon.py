@@ -96,33 +96,47 @@ def test_the_surgeon_needs_the_delta_pose_control_mode():
         env.close()
 
 
-def test_an_env_reset_alone_is_planned_again_and_the_others_go_on(env_for):
-    """Parallel envs auto-reset on their own: the surgeon plans again exactly the envs whose step count fell
-    (here one CPU env, reset mid-incision through a partial reset), and starts their approach over."""
+def test_an_env_reset_alone_is_planned_again(env_for):
+    """One CPU env reset mid-incision through a partial reset: the surgeon plans again and starts over."""
     env = env_for("high_poly", target_sector=1)
     env.reset(seed=0)
     surgeon = ReferenceSurgeon(env)
     env.step(surgeon.act())
     while surgeon.phase_names() == ["approach"]:
         env.step(surgeon.act())
-    for _ in range(5):
-        env.step(surgeon.act())
-    assert surgeon.phase_names() != ["approach"] and int(env.unwrapped.elapsed_steps[0]) < 150
-    plan = surgeon.plan
-    surgeon._replan(torch.tensor([False]))  # no env restarted: plan and phase kept
-    assert surgeon.phase_names() != ["approach"] and torch.equal(surgeon.plan.entry, plan.entry)
     plans = []
     surgeon.reset = lambda *a, _reset=surgeon.reset, **k: plans.append(_reset(*a, **k)) or plans[-1]
     env.step(surgeon.act())
     assert not plans  # a step on: no new plan
     env.unwrapped.reset(options=dict(env_idx=torch.tensor([0])))
-    action = surgeon.act()  # the step count fell: this env is planned again
-    assert len(plans) == 1 and torch.equal(plans[0].entry, plan.entry) and torch.isfinite(action).all()  # same eye
-    assert surgeon.phase_names() == ["approach"]  # the tool went back to its rest pose: the approach starts over
-    while surgeon.phase_names() == ["approach"]:
-        env.step(surgeon.act())
-    surgeon._replan(torch.tensor([True]))  # the rows' merge, as for one of many envs
-    assert surgeon.phase_names() == ["approach"] and torch.equal(surgeon.plan.entry, plan.entry)
+    action = surgeon.act()
+    assert len(plans) == 1 and torch.isfinite(action).all() and surgeon.phase_names() == ["approach"]
+
+
+def test_of_many_envs_those_reset_alone_are_planned_again_and_the_others_go_on(env_for):
+    """Parallel envs auto-reset on their own (GPU); here the surgeon's bookkeeping on three rows: which envs began
+    a new episode since the last act, and a replan of those rows that keeps the others' plan and phase."""
+    env = env_for("high_poly")
+    env.reset(seed=0)
+    surgeon = ReferenceSurgeon(env)
+    plan = surgeon.reset()
+    surgeon._elapsed = torch.tensor([5, 0, 7])
+    # After a step: env 0 one further; env 1 reset after an episode of one step; env 2 reset mid-episode.
+    assert surgeon._restarted(torch.tensor([6, 0, 0])).tolist() == [False, True, True]
+    assert surgeon._restarted(torch.tensor([5, 0, 7])).tolist() == [False, False, False]  # no step since: none
+    rows3 = lambda x, shift=0.0: torch.stack([x[0] + shift] * 3) if x.is_floating_point() else torch.stack([x[0]] * 3)  # noqa: E731
+    old = type(plan)(**{k: rows3(v) for k, v in vars(plan).items()})
+    new = type(plan)(**{k: rows3(v, 1.0) for k, v in vars(plan).items()})
+
+    def fake_reset(seed=None, info=None):
+        surgeon.plan, surgeon.phase = new, torch.zeros(3, dtype=torch.int64)
+        return new
+
+    surgeon.plan, surgeon.phase, surgeon.reset = old, torch.tensor([2, 3, 2]), fake_reset
+    surgeon._replan(torch.tensor([False, True, True]))
+    assert surgeon.phase.tolist() == [2, 0, 0]  # the reset ones approach anew; env 0 goes on inserting
+    assert torch.equal(surgeon.plan.entry[0], old.entry[0]) and torch.equal(surgeon.plan.entry[1:], new.entry[1:])
+    assert torch.equal(surgeon.plan.rot[0], old.rot[0]) and torch.equal(surgeon.plan.path_clear, old.path_clear)
 
 
 def _bad(env_for, name, stage="high_poly"):

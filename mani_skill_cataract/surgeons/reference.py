@@ -392,6 +392,7 @@ class ReferenceSurgeon:
         self.phase: torch.Tensor | None = None
         self._fresh = False
         self._elapsed: torch.Tensor | None = None  # the envs' step counts at the last act
+        self._replans = 0
 
     @property
     def num_envs(self) -> int:
@@ -413,10 +414,19 @@ class ReferenceSurgeon:
         self._fresh, self._elapsed = True, u.elapsed_steps.detach().to("cpu", copy=True)  # (ManiSkill counts in place)
         return self.plan
 
+    def _restarted(self, elapsed: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: the envs that began a new episode since the last act, from their step counts ``elapsed``. A
+        step counts every env one further and a reset sets it to 0: so after a step (some env one further), the
+        envs not one further were reset, even one whose last episode ended on its first step. (One act a step.)"""
+        stepped = elapsed == self._elapsed + 1
+        return ~stepped if bool(stepped.any()) else torch.zeros_like(stepped)
+
     def _replan(self, rows: torch.Tensor) -> None:
-        """Plan again for the envs ``rows`` (B,) bool alone, which began new episodes; the others go on."""
+        """Plan again for the envs ``rows`` (B,) bool alone, which began new episodes; the others go on. Each
+        replan draws new jitter (seeded by their count)."""
         plan, phase = self.plan, self.phase
-        new = self.reset()
+        self._replans += 1
+        new = self.reset(seed=self._replans)
         expand = lambda x: rows.reshape(-1, *[1] * (x.dim() - 1))  # noqa: E731
         self.plan = IncisionPlan(**{f.name: torch.where(expand(getattr(new, f.name)), getattr(new, f.name), getattr(plan, f.name))
                                     for f in fields(IncisionPlan)})
@@ -432,14 +442,14 @@ class ReferenceSurgeon:
 
     def act(self) -> torch.Tensor:
         """(num_envs, 6) normalised ``pd_ee_delta_pose`` action for the current state."""
-        # A new episode (the env is at step 0 and this plan was made earlier): plan again; envs whose step count
-        # fell since the last act were reset alone (a partial reset, or parallel envs' auto-reset): plan those.
+        # A new episode (the env is at step 0 and this plan was made earlier): plan again; envs reset alone since
+        # the last act (a partial reset, or parallel envs' auto-reset): plan those.
         u = self.env.unwrapped
         elapsed = u.elapsed_steps.detach().to("cpu", copy=True)
         if self.plan is None or (int(elapsed.max()) == 0 and not self._fresh):
             self.reset()
-        elif bool((elapsed < self._elapsed).any()):
-            self._replan(elapsed < self._elapsed)
+        elif bool(self._restarted(elapsed).any()):
+            self._replan(self._restarted(elapsed))
         self._fresh, self._elapsed = False, elapsed
         pose = u.agent.tcp_pose
         p = pose.p.detach().to("cpu", torch.float64)
