@@ -125,8 +125,8 @@ class TorchOps:
 _VIEWS: dict[int, tuple] = {}
 
 
-def _forget_view(key: int, _ref) -> None:
-    _VIEWS.pop(key, None)
+def _forget_view(key: int, _ref, views: dict = _VIEWS) -> None:
+    views.pop(key, None)  # (bound early: a callback at interpreter exit may find the module's globals gone)
 
 
 class NumpyOps:
