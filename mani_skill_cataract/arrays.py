@@ -25,9 +25,9 @@ class TorchOps:
 
     name = "torch"
     float32, float64, int64 = torch.float32, torch.float64, torch.int64
-    cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, unique, amin, amax = (
+    cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, minimum, unique, amin, amax = (
         torch.cat, torch.stack, torch.where, torch.floor, torch.sqrt, torch.sin, torch.acos, torch.atan2, torch.rad2deg,
-        torch.remainder, torch.maximum, torch.unique, torch.amin, torch.amax)
+        torch.remainder, torch.maximum, torch.minimum, torch.unique, torch.amin, torch.amax)
     bincount, isin, isnan, nan_to_num, eigh = torch.bincount, torch.isin, torch.isnan, torch.nan_to_num, torch.linalg.eigh
 
     @staticmethod
@@ -134,9 +134,9 @@ class NumpyOps:
 
     name = "numpy"
     float32, float64, int64 = np.float32, np.float64, np.int64
-    cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, amin, amax = (
+    cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, minimum, amin, amax = (
         np.concatenate, np.stack, np.where, np.floor, np.sqrt, np.sin, np.arccos, np.arctan2, np.rad2deg, np.remainder,
-        np.maximum, np.amin, np.amax)
+        np.maximum, np.minimum, np.amin, np.amax)
     bincount, isnan, nan_to_num, eigh = np.bincount, np.isnan, np.nan_to_num, np.linalg.eigh
 
     @staticmethod

@@ -55,6 +55,20 @@ def _pose_tool(env, qpos=TOOL_QPOS_ABOVE_CORNEA, seed: int = 0) -> dict:
 
 
 # --------------------------------------------------------------------------------------------- observations
+def test_edge_points_and_their_distances_are_the_same_from_numpy_and_torch(make_env):
+    """On the CPU the env reads the sharp edge's distances to the eye on NumPy, on CUDA on torch."""
+    env = make_env(obs_mode="state", render_backend="none", control_mode="pd_ee_delta_pose").unwrapped
+    env.reset(seed=0)
+    env.step(torch.tensor([[0.3, -0.5, 0.2, 0.4, -0.2, 0.6]]))
+    raw = env.agent.tcp_raw_pose
+    points_t, points_np = (env.agent.sharp_edge_points_world(5, x) for x in (raw, raw.numpy()))
+    assert isinstance(points_np, np.ndarray) and points_np.dtype == np.float32
+    np.testing.assert_array_equal(points_np, points_t.numpy())
+    d_t, d_np = env.eye.surface_distance_m(points_t), env.eye.surface_distance_m(points_np)
+    assert isinstance(d_np, np.ndarray) and d_np.dtype == np.float32 and d_np.shape == (1, 9)
+    np.testing.assert_allclose(d_np, d_t.numpy(), rtol=0, atol=1e-8)  # float32 norms, rounded alike or one ulp off
+
+
 def test_state_obs_is_the_flattened_state_dict(make_env):
     flat = make_env(obs_mode="state")
     tree = make_env(obs_mode="state_dict")

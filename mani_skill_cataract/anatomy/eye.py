@@ -11,7 +11,7 @@ from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.tissue import tissue_at
-from mani_skill_cataract.arrays import ops_of
+from mani_skill_cataract.arrays import NumpyOps, ops_of
 from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir, cache_key, cached_folder
 
 PROFILE_SAMPLES = 1025  # the posterior corneal profile's table: ~6 um apart, interpolation error well under 1 um
@@ -102,8 +102,12 @@ class Eye:
         return tissue_at(self.geometry, points_m)
 
     def surface_distance_m(self, points_m: torch.Tensor) -> torch.Tensor:
-        """Signed distance (m) from world points (B, N, 3) to the eye's outer surface, positive outside."""
-        return self.geometry.surface_distance(points_m.to(self.geometry.device, self.geometry.R_g.dtype))
+        """Signed distance (m) from world points (B, N, 3) to the eye's outer surface, positive outside: a torch
+        tensor, or a NumPy array (in the eye's dtype) for a NumPy array."""
+        g = self.geometry
+        if ops_of(points_m) is NumpyOps:
+            return g.surface_distance(points_m.astype(NumpyOps.view(g.R_g).dtype, copy=False))
+        return g.surface_distance(points_m.to(g.device, g.R_g.dtype))
 
 
 def mesh_dir(params: EyeParams, stage: str, cache_root: Path | None = None) -> Path:

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.params import PERIPHERAL_PACHYMETRY_RADIUS_MM, EyeParams
+from mani_skill_cataract.arrays import ops_of
 
 MM = 1e-3
 
@@ -208,17 +209,19 @@ class EyeGeometry:
         return b(self.z_lp) + b(self.R_lp) - torch.sqrt(torch.clamp(b(self.R_lp) ** 2 - r**2, min=0.0))
 
     def surface_distance(self, points: torch.Tensor) -> torch.Tensor:
-        """Signed distance (m) from points (B, N, 3) to the eye's outer surface: positive outside.
+        """Signed distance (m) from points (B, N, 3) to the eye's outer surface: positive outside. A torch tensor,
+        or a NumPy array for a NumPy array (the env's per-step read on the CPU).
 
         The outer surface is the union of the globe and the corneal sphere's cap; the minimum of the two
         spheres' signed distances is exact outside the eye (and a close bound inside).
         """
-        b = lambda x: self._b(x, points[..., 0])  # noqa: E731
-        d_globe = torch.linalg.norm(points, dim=-1) - b(self.R_g)
-        centre = torch.zeros_like(points)
+        ops = ops_of(points)
+        b = lambda x: self._b(ops.view(x), points[..., 0])  # noqa: E731
+        d_globe = ops.norm(points) - b(self.R_g)
+        centre = ops.zeros(points.shape, points.dtype, points)
         centre[..., 2] = b(self.z_ca)
-        d_cornea = torch.linalg.norm(points - centre, dim=-1) - b(self.R_a)
-        return torch.minimum(d_globe, d_cornea)
+        d_cornea = ops.norm(points - centre) - b(self.R_a)
+        return ops.minimum(d_globe, d_cornea)
 
 
 def _smoothstep(x: torch.Tensor) -> torch.Tensor:

@@ -531,7 +531,9 @@ class CataractIncisionEnv(BaseEnv):
 
         def read():
             raw = self.agent.tcp_raw_pose
-            return raw, self.eye.surface_distance_m(self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE, raw))
+            ops = NumpyOps if raw.device.type == "cpu" else TorchOps  # on the CPU NumPy, as the bookkeeping (evaluate)
+            points = self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE, ops.view(raw))
+            return raw, ops.tensor(self.eye.surface_distance_m(points))
 
         return self._per_pose("tool", read)
 
