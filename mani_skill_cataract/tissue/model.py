@@ -177,6 +177,7 @@ class TissueModel:
             blunt_volume=self.samples["blunt_volume"].repeat(self.num_envs), tear_threshold=self.tear_threshold_m3,
             removed=self.removed.view(-1), cut_count=self.cut_count, torn_count=self.torn_count,
             step_cut=self.step_cut, step_torn=self.step_torn, stress=self.stress_m3.view(-1),
+            no_bits=torch.zeros(0, dtype=torch.int64, device=dev),
         )
         self._a = {k: self.ops.view(v) for k, v in tensors.items()}
         grid_arrays = self.grid.arrays(self.ops)
@@ -336,12 +337,10 @@ class TissueModel:
         env, ids = self.step_removed_arrays()
         return self.ops.tensor(env), self.ops.tensor(ids)
 
-    @single_threaded_on_cpu
     def step_removed_arrays(self):
         """:meth:`step_removed` as arrays of ``self.ops`` (NumPy on the CPU's compiled and NumPy steps, torch
         otherwise): what the task reads every step, without a round trip through torch."""
-        ops = self.ops
-        bit = ops.cat(self._step_removed) if self._step_removed else ops.view(torch.zeros(0, dtype=torch.int64, device=self.device))
+        bit = self.ops.cat(self._step_removed) if self._step_removed else self._a["no_bits"]
         env = bit // self._bits_per_env
         return env, bit - env * self._bits_per_env
 
