@@ -143,6 +143,7 @@ class NumpyOps:
     def isin(a: np.ndarray, values: np.ndarray) -> np.ndarray:
         # One value (one CPU env): a comparison, a twentieth of np.isin's cost
         return a == values[0] if len(values) == 1 else np.isin(a, values)
+
     index_max, index_min = staticmethod(np.maximum.at), staticmethod(np.minimum.at)
 
     @staticmethod
@@ -249,6 +250,12 @@ def resolve_backend(device: torch.device, backend: str | None = None) -> str:
 def ops_of(a):
     """The operations of an array's kind: NumPy for NumPy arrays (and scalars), torch for tensors."""
     return NumpyOps if isinstance(a, (np.ndarray, np.generic)) else TorchOps
+
+
+def ops_for_device(device: torch.device):
+    """The array operations for tensors on ``device``: NumPy views on the CPU (a fifth of torch's per-call cost),
+    torch elsewhere."""
+    return NumpyOps if device.type == "cpu" else TorchOps
 
 
 def ops_for(backend: str):

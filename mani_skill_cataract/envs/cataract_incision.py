@@ -89,7 +89,7 @@ from mani_skill_cataract.anatomy import Eye, EyeParams, Tissue
 from mani_skill_cataract.anatomy.eye import mesh_dir
 from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS_APPEARANCE, RENDER_MESH, RENDERED_PARTS, STAGES
 from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
-from mani_skill_cataract.arrays import NumpyOps, TorchOps
+from mani_skill_cataract.arrays import NumpyOps, ops_for_device
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
@@ -531,7 +531,7 @@ class CataractIncisionEnv(BaseEnv):
 
         def read():
             raw = self.agent.tcp_raw_pose
-            ops = NumpyOps if raw.device.type == "cpu" else TorchOps  # on the CPU NumPy, as the bookkeeping (evaluate)
+            ops = ops_for_device(raw.device)  # on the CPU NumPy, as the bookkeeping (evaluate)
             points = self.agent.sharp_edge_points_world(EDGE_SAMPLES_PER_EDGE, ops.view(raw))
             return raw, ops.tensor(self.eye.surface_distance_m(points))
 
@@ -614,7 +614,7 @@ class CataractIncisionEnv(BaseEnv):
         self._new_flags = torch.zeros_like(self._flags)  # raised this step (reward)
         self._opened = torch.zeros(B, dtype=torch.bool, device=dev)
         self._chamber_depth = torch.zeros(B, dtype=torch.float32, device=dev)  # deepest so far (m)
-        self._use_task_ops(NumpyOps if dev.type == "cpu" else TorchOps)
+        self._use_task_ops(ops_for_device(dev))
         self._stage_index = torch.full((B,), STAGES.index(self.stage), dtype=torch.int64, device=dev)
         self._flag_keys = [f"technique_{name}" for name in TECHNIQUE_FLAGS]
         # The openings' voxels (removed corneal surface voxels), collected as steps remove them: measuring the

@@ -40,7 +40,7 @@ high_poly [--randomize-anatomy] [--blade-width-mm 2.75]`` prints a sector x stag
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -427,9 +427,7 @@ class ReferenceSurgeon:
         plan, phase = self.plan, self.phase
         self._replans += 1
         new = self.reset(seed=self._replans)
-        expand = lambda x: rows.reshape(-1, *[1] * (x.dim() - 1))  # noqa: E731
-        self.plan = IncisionPlan(**{f.name: torch.where(expand(getattr(new, f.name)), getattr(new, f.name), getattr(plan, f.name))
-                                    for f in fields(IncisionPlan)})
+        self.plan = IncisionPlan(**_select_rows(vars(new), rows, vars(plan)))
         self.phase = torch.where(rows, self.phase, phase)
 
     @property
@@ -448,8 +446,10 @@ class ReferenceSurgeon:
         elapsed = u.elapsed_steps.detach().to("cpu", copy=True)
         if self.plan is None or (int(elapsed.max()) == 0 and not self._fresh):
             self.reset()
-        elif bool(self._restarted(elapsed).any()):
-            self._replan(self._restarted(elapsed))
+        else:
+            restarted = self._restarted(elapsed)
+            if bool(restarted.any()):
+                self._replan(restarted)
         self._fresh, self._elapsed = False, elapsed
         pose = u.agent.tcp_pose
         p = pose.p.detach().to("cpu", torch.float64)

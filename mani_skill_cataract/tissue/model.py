@@ -150,7 +150,7 @@ class TissueModel:
         # handled as one int64, ``bit << LABEL_BITS | label``.
         self._bits_per_env = 32 * grid.state_words
         self._make_step_arrays()
-        self._fractions: dict[int, object] = {}  # 0..S as float64, by substep count S
+        self._substep_indices: dict[int, object] = {}  # 0..S as float64 arrays, by substep count S
         self._step_removed: list = []  # the bits each removal of the last step removed, in the step's backend
         # Only step() writes the step counts and stress (reset and state restores zero them): they are zeroed at
         # the next step only if the last one wrote them.
@@ -198,14 +198,14 @@ class TissueModel:
         # The step's arrays view the state tensors' memory: a copy or a pickle makes them again from its own
         # tensors (copied arrays would no longer be the tensors).
         state = dict(self.__dict__)
-        for name in ("_a", "_fractions", "_step_removed", "_kernel_args"):
+        for name in ("_a", "_substep_indices", "_step_removed", "_kernel_args"):
             state.pop(name, None)
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._make_step_arrays()
-        self._fractions, self._step_removed = {}, []
+        self._substep_indices, self._step_removed = {}, []
 
     # ------------------------------------------------------------------------------------------- state
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
@@ -280,10 +280,10 @@ class TissueModel:
         # Each env sweeps in its own substeps, s / its count, divided (as the compiled step does; linspace rounds
         # some differently), and holds its last pose for the rest of the batch's: so a cut does not depend on the
         # other envs of the batch. Held poses do not move: they cut nothing.
-        if substeps not in self._fractions:
-            self._fractions[substeps] = ops.view(torch.arange(substeps + 1, dtype=torch.float64, device=self.device))
+        if substeps not in self._substep_indices:
+            self._substep_indices[substeps] = ops.view(torch.arange(substeps + 1, dtype=torch.float64, device=self.device))
         env_substeps = ops.clip(-ops.floor(-env_reach / (h / 2)), lo=1.0)  # (B,) ceil, at least one
-        t = ops.clip(self._fractions[substeps][None] / env_substeps[:, None], hi=1.0)  # (B, S+1)
+        t = ops.clip(self._substep_indices[substeps][None] / env_substeps[:, None], hi=1.0)  # (B, S+1)
         weights = ops.stack([1 - t, t], 1)[..., None]  # (B, 2, S+1, 1)
         t = t[:, :, None, None]
         rot = quat_to_matrices(slerp(ops, q, dot, half_turn, weights, a["flip"]), a["quat_coef"], a["eye"])  # (B, S+1, 2, 3, 3)
