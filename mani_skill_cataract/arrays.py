@@ -144,12 +144,26 @@ class NumpyOps:
         # One value (one CPU env): a comparison, a twentieth of np.isin's cost
         return a == values[0] if len(values) == 1 else np.isin(a, values)
 
-    index_max, index_min = staticmethod(np.maximum.at), staticmethod(np.minimum.at)
+    @staticmethod
+    def index_max(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
+        if len(out) == 1 and len(values):  # one env: every index is 0 (ufunc.at costs several reductions)
+            out[0] = np.maximum(out[0], values.max())
+        else:
+            np.maximum.at(out, idx, values)
+
+    @staticmethod
+    def index_min(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
+        if len(out) == 1 and len(values):
+            out[0] = np.minimum(out[0], values.min())
+        else:
+            np.minimum.at(out, idx, values)
 
     @staticmethod
     def segment_sum(values: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
         """(n, ...) sums (float64) of the rows of ``values`` (N, ...) by their segment ``idx`` (N,) in [0, n): a
         weighted bincount per column (np.add.at on rows of thousands of voxels costs several times more)."""
+        if n == 1:  # one env (the CPU's usual case): every row is segment 0
+            return values.sum(0, dtype=np.float64, keepdims=True)
         columns = values.reshape(len(values), int(np.prod(values.shape[1:])))  # (-1 cannot size an empty one)
         sums = [np.bincount(idx, weights=columns[:, j], minlength=n) for j in range(columns.shape[1])]
         return np.stack(sums, 1).reshape((n,) + values.shape[1:])

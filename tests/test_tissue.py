@@ -12,7 +12,7 @@ from mani_skill.utils.geometry.rotation_conversions import quaternion_multiply
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
 from mani_skill_cataract.rotations import rotation_vector_to_quaternion
-from mani_skill_cataract.tissue.grid import STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
+from mani_skill_cataract.tissue.grid import OPEN_ABOVE, OPEN_BELOW, STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
 from mani_skill_cataract.arrays import BACKENDS, resolve_backend
 from mani_skill_cataract.tissue.model import TissueModel
 
@@ -111,6 +111,17 @@ def test_eye_grid_holds_every_solid_voxel_of_the_front_of_the_eye(eye_grid):
 
 
 # ------------------------------------------------------------------------------------------- cutting
+
+def test_run_open_marks_the_runs_whose_ends_are_tissue_surfaces(eye_grid):
+    # Against a lookup of the voxel right above each run's top and right below its bottom.
+    h = eye_grid.voxel_size_m
+    top = eye_grid.run_id0 + eye_grid.run_length.to(torch.int64) - 1
+    above = eye_grid.lookup(eye_grid.centers(top) + torch.tensor([0.0, 0.0, h], dtype=torch.float64)) >= 0
+    below = eye_grid.lookup(eye_grid.centers(eye_grid.run_id0) - torch.tensor([0.0, 0.0, h], dtype=torch.float64)) >= 0
+    assert torch.equal((eye_grid.run_open & OPEN_ABOVE) > 0, ~above)
+    assert torch.equal((eye_grid.run_open & OPEN_BELOW) > 0, ~below)
+    assert above.any() and below.any() and not above.all()  # touching runs (a tissue boundary in a column) exist
+
 @pytest.mark.parametrize("h_mm", [0.05, 0.02])
 def test_a_straight_plunge_removes_the_blades_footprint(h_mm):
     """Tip first into a slab: the front edges sweep the part of the blade's plane inside the slab, one voxel thick.

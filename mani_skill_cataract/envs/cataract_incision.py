@@ -523,7 +523,8 @@ class CataractIncisionEnv(BaseEnv):
 
     def edge_to_eye_distance(self) -> torch.Tensor:
         """(B,) signed distance (m) from the blade's sharp edge to the eye's outer surface."""
-        return self._per_pose("edge_distance", lambda: self._tool_state()[1].min(dim=1).values)
+        ops = ops_for_device(self.device)  # NumPy on the CPU, as the distances are made
+        return self._per_pose("edge_distance", lambda: ops.tensor(ops.amin(ops.view(self._tool_state()[1]), 1)))
 
     def _tool_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The tip's raw pose (B, 7) and the signed distances (B, K) of the sharp edge's points (tip first) to the

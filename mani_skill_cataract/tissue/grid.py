@@ -30,6 +30,7 @@ VESSEL_MARGIN_M = 0.12e-3  # vessels stand this far above the globe's surface at
 MIN_VOXEL_SIZE_M = 0.005e-3
 MAX_VOXEL_SIZE_M = 0.2e-3  # coarser leaves the cornea fewer than three voxels thick
 STATE_BYTES_LIMIT = 64 * 2**20  # per environment (issue: 0.01 mm must fit in 64 MB)
+OPEN_BELOW, OPEN_ABOVE = 1, 2  # bits of VoxelGrid.run_open
 
 
 def single_threaded_on_cpu(method):
@@ -95,6 +96,7 @@ class VoxelGrid:
     col_k_lo: torch.Tensor = field(init=False, repr=False, compare=False)  # (nx * ny,) int32: the column's runs
     col_k_hi: torch.Tensor = field(init=False, repr=False, compare=False)  # cover k in [k_lo, k_hi)
     key_weights: torch.Tensor = field(init=False, repr=False, compare=False)  # (3,) float64: (ny nz, nz, 1)
+    run_open: torch.Tensor = field(init=False, repr=False, compare=False)  # (R,) uint8: OPEN_BELOW | OPEN_ABOVE bits
     _views: dict = field(init=False, repr=False, compare=False)  # backend name -> its arrays of the runs
 
     def __post_init__(self):
@@ -115,6 +117,14 @@ class VoxelGrid:
         self._steps = [1 << b for b in reversed(range(max(most - 1, 0).bit_length()))]
         self._shape_f = torch.tensor(self.shape, dtype=torch.float64, device=self.run_key.device)
         self.key_weights = torch.tensor([ny * nz, nz, 1], dtype=torch.float64, device=self.run_key.device)
+        # Whether a run's bottom (top) voxel is a tissue surface: no stored voxel right below (above) it in its
+        # column. The next run (sorted by key) is the only one that can start right above a run's top, in the same
+        # column unless the top is the column's last voxel.
+        top = self.run_key + self.run_length - 1
+        touching = (self.run_key[1:] == top[:-1] + 1) & (top[:-1] % nz < nz - 1)  # run r's top meets run r+1's bottom
+        closed = torch.zeros(len(self.run_key) + 1, dtype=torch.bool, device=col.device)
+        closed[1:-1] = touching
+        self.run_open = (~closed[:-1]).to(torch.uint8) * OPEN_BELOW + (~closed[1:]).to(torch.uint8) * OPEN_ABOVE
         self._views = {}
 
     @property
@@ -133,7 +143,7 @@ class VoxelGrid:
     @property
     def static_bytes(self) -> int:
         """Memory of the runs (shared by all environments)."""
-        runs = (self.run_key, self.run_length, self.run_label, self.run_id0, self.col_run, self.col_k_lo, self.col_k_hi)
+        runs = (self.run_key, self.run_length, self.run_label, self.run_id0, self.run_open, self.col_run, self.col_k_lo, self.col_k_hi)
         return sum(t.numel() * t.element_size() for t in runs)
 
     def to(self, device) -> "VoxelGrid":
@@ -338,7 +348,7 @@ class VoxelGrid:
         return cls.from_columns(h, origin, (n_xy, n_xy, nz), lambda p: tissue_at(g, p), candidates, device=device)
 
 
-_TENSORS = ("origin_m", "run_key", "run_length", "run_label", "run_id0", "col_run", "col_k_lo", "col_k_hi", "_shape_f", "key_weights")
+_TENSORS = ("origin_m", "run_key", "run_length", "run_label", "run_id0", "run_open", "col_run", "col_k_lo", "col_k_hi", "_shape_f", "key_weights")
 
 
 def _estimate_voxels(g: EyeGeometry, r_box: float, h: float) -> float:

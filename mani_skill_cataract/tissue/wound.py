@@ -50,6 +50,7 @@ import torch
 
 from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
 from mani_skill_cataract.arrays import NumpyOps, ops_of
+from mani_skill_cataract.tissue.grid import OPEN_ABOVE, OPEN_BELOW
 from mani_skill_cataract.tissue.model import TissueModel
 
 OPENINGS = ("external", "internal")
@@ -99,9 +100,11 @@ def count_openings(columns: np.ndarray, voxel_size_m: float) -> int:
 
 
 @functools.lru_cache(maxsize=None)
-def _cornea_labels(device: torch.device) -> torch.Tensor:
-    """The corneal layers' labels (uint8) on ``device``, made once: read, never written."""
-    return torch.tensor([int(t) for t in CORNEA_LAYERS], dtype=torch.uint8, device=device)
+def _is_cornea(device: torch.device) -> torch.Tensor:
+    """(256,) bool on ``device``, indexed by tissue label: the corneal layers. Made once: read, never written."""
+    table = torch.zeros(256, dtype=torch.bool, device=device)
+    table[[int(t) for t in CORNEA_LAYERS]] = True
+    return table
 
 
 def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
@@ -112,23 +115,16 @@ def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> 
     below, it), so an env can collect its openings' voxels step by step from the voxels each step removes.
     """
     grid, ops = model.grid, ops_of(ids)
-    if not len(ids):
-        empty = (ops.zeros(0, ops.int64, ids), ops.zeros((0, 3), ops.int64, ids))
-        return {"external": empty, "internal": empty}
     # The openings are the removed corneal voxels at the top (external) and the bottom (internal) of their
-    # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved. The voxel
-    # above one is stored when it is in the same run or the next run starts right above it in the same column
-    # (runs are sorted by key); likewise below.
-    a, nz, last = grid.arrays(ops), grid.shape[2], len(grid.run_key) - 1
+    # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved. Such a
+    # voxel is its run's top (bottom) voxel, in a run with no stored voxel above (below) it (VoxelGrid.run_open).
+    a = grid.arrays(ops)
     run, offset, key = grid.locate(ids)
-    ijk = grid.key_indices(key)
-    k = ijk[:, 2]
-    next_run, prev_run = ops.clip(run + 1, hi=last), ops.clip(run - 1, lo=0)
-    run_key, run_length = a["run_key"], a["run_length"]
-    above = (offset < run_length[run] - 1) | ((run_key[next_run] == key + 1) & (run < last) & (k < nz - 1))
-    below = (offset > 0) | ((run_key[prev_run] + run_length[prev_run] == key) & (run > 0) & (k > 0))
-    cornea = ops.isin(a["run_label"][run], ops.view(_cornea_labels(model.device)))
-    return {name: (env[sel], ijk[sel]) for name, sel in (("external", cornea & ~above), ("internal", cornea & ~below))}
+    cornea = ops.view(_is_cornea(model.device))[ops.astype(a["run_label"][run], ops.int64)]  # (torch: uint8 would mask)
+    is_open = a["run_open"][run]
+    top = (offset == ops.astype(a["run_length"][run], ops.int64) - 1) & ((is_open & OPEN_ABOVE) > 0)
+    bottom = (offset == 0) & ((is_open & OPEN_BELOW) > 0)
+    return {name: (env[sel], grid.key_indices(key[sel])) for name, sel in (("external", cornea & top), ("internal", cornea & bottom))}
 
 
 def measure_opening(grid, name: str, env: torch.Tensor, ijk: torch.Tensor, num_rows: int) -> dict[str, torch.Tensor]:
