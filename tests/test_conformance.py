@@ -476,6 +476,26 @@ def test_gymnasium_env_checker_passes():
     env.close()  # closing twice is allowed
 
 
+@pytest.mark.parametrize("obs_mode", ["state", "state_dict"])
+def test_every_call_returns_new_info_and_obs_tensors(obs_mode):
+    """gymnasium's rule that no two calls share returned data, checked on the batched tensors: through
+    CPUGymWrapper the per-env entries become NumPy scalars (copies), which hides shared (B,) tensors."""
+    env = gym.make(ENV_ID, **{**FAST, "obs_mode": obs_mode})
+    calls = [env.reset(seed=0)]
+    for _ in range(3):  # the tool moves in the air: nothing of the task's state changes
+        obs, _, _, _, info = env.step(torch.zeros(env.action_space.shape))
+        calls.append((obs, info))
+    storages = []
+    for obs, info in calls:
+        leaves = dict(_leaves({"obs": obs, "info": info}))
+        storages.append({x.untyped_storage().data_ptr(): k for k, x in leaves.items() if isinstance(x, torch.Tensor) and x.numel()})
+    for i in range(len(calls)):
+        for j in range(i + 1, len(calls)):
+            shared = [storages[i][p] for p in storages[i].keys() & storages[j].keys()]
+            assert not shared, f"calls {i} and {j} return the same data: {shared}"
+    env.close()
+
+
 def test_make_by_module_path_in_a_fresh_process():
     code = (
         "import sys, gymnasium as gym\n"

@@ -112,6 +112,9 @@ START_ROLL_RAD = math.radians(10.0)
 EDGE_SAMPLES_PER_EDGE = 9
 DEFAULT_VOXEL_SIZE_M = 0.05e-3
 OPENED_WIDTH_FRACTION = 0.8  # the internal opening's width, as a fraction of the blade's, that completes the cut
+# The wound's entries of info: its measures (float32; mm, degrees) and its indices (int64)
+WOUND_VALUE_KEYS = ("wound_phi_deg", "entry_inside_limbus_mm", "external_width_mm", "internal_width_mm", "tunnel_length_mm")
+WOUND_INDEX_KEYS = ("sector", "half", "perforations")
 
 _WRONG_HIGH = (Tissue.SCLERA, Tissue.VEIN, Tissue.ARTERY, Tissue.IRIS, Tissue.LENS_CAPSULE, Tissue.LENS, Tissue.OPTIC_NERVE)
 WRONG_TISSUES = {"high_poly": _WRONG_HIGH, "low_poly": _WRONG_HIGH + (Tissue.LIMBUS,)}
@@ -552,14 +555,19 @@ class CataractIncisionEnv(BaseEnv):
                 self._pose_cache[key] = value
         return value
 
+    def get_info(self) -> dict:
+        info = super().get_info()
+        if not self.gpu_sim_enabled:  # ManiSkill hands out its in-place step counter there: a kept info would change
+            info["elapsed_steps"] = info["elapsed_steps"].clone()
+        return info
+
     def evaluate(self) -> dict:
         if self.tissue is None:
             return dict()
         # Few calls: a step on one CPU env is bound by their count, so there this runs on NumPy views of the state
-        # (a NumPy call costs a fifth of a torch call), on CUDA on torch (self._ops); the entries are torch. Values
-        # the env updates in place are copied, so that an info kept (say, an episode's final one) does not change
-        # when the env steps on; the wound's entries are rebuilt, not updated, when the wound changes, and the
-        # stage never changes.
+        # (a NumPy call costs a fifth of a torch call), on CUDA on torch (self._ops); the entries are torch. Every
+        # entry is new data (gymnasium's rule; tested): values the env keeps or updates in place are copied, so that
+        # an info kept (say, an episode's final one) does not change when the env steps on.
         ops, v, t = self._ops, self._ops.view, self.tissue
         counts = ops.stack([v(t.cut_count), v(t.torn_count), v(t.step_cut), v(t.step_torn)])  # a copy: rows contiguous
         wrong = (counts[0] + counts[1])[:, self._wrong_labels].any(1)
@@ -569,11 +577,13 @@ class CataractIncisionEnv(BaseEnv):
         target = ops.copy(v(self._target))
         values = dict(
             success=complete & ~wrong & ~flags.any(0), fail=wrong | flags[self._terminal_flags].any(0),
-            target_sector=target, in_target_sector=v(self._wound_info["sector"]) == target, incision_opened=opened,
+            target_sector=target, in_target_sector=self._wound_indices[0] == target, incision_opened=opened,
             chamber_depth_mm=v(self._chamber_depth) * 1e3, blade_angle_deg=self._blade_angle_deg(),
         )
         info = {k: ops.tensor(x) for k, x in values.items()}
-        info.update(stage=self._stage_index, **self._wound_info)
+        # The stage and the wound's entries change seldom: copies of them (cat copies), never the same data twice.
+        info.update(zip(("stage",) + WOUND_INDEX_KEYS, ops.tensor(ops.cat([v(self._stage_index)[None], self._wound_indices])).unbind(0)))
+        info.update(zip(WOUND_VALUE_KEYS, ops.tensor(ops.copy(self._wound_values)).unbind(0)))
         info.update(zip(self._flag_keys, ops.tensor(flags).unbind(0)))
         info.update(zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), ops.tensor(counts).unbind(0)))
         info["tissue_stress_m3"] = ops.tensor(ops.astype(v(t.stress_m3), ops.float32))
@@ -685,7 +695,8 @@ class CataractIncisionEnv(BaseEnv):
             self._refresh_wound_info()
 
     def _refresh_wound_info(self) -> None:
-        """The wound's entries of ``info`` (mm, degrees), rebuilt only when a wound changes."""
+        """The wound's entries of ``info`` (mm, degrees) as two arrays of ``self._ops``, rebuilt only when a wound
+        changes (``evaluate`` hands out copies: every call's info is new data)."""
         ops, v = self._ops, self._ops.view
         w = {k: v(x) for k, x in self._wound.items()}
         phi = angle_about_axis(w["external_center_m"])
@@ -697,13 +708,8 @@ class CataractIncisionEnv(BaseEnv):
         # breaks every equality check on info (gymnasium's check_env, replays compared step by step). Converted
         # together: a wound changes on many steps of an incision.
         lengths = ops.stack([inside, w["external_width_m"], w["internal_width_m"], w["tunnel_length_m"]])
-        values = ops.nan_to_num(ops.astype(ops.cat([ops.rad2deg(phi)[None], lengths * 1e3]), ops.float32), nan=0.0)
-        names = ("wound_phi_deg", "entry_inside_limbus_mm", "external_width_mm", "internal_width_mm", "tunnel_length_mm")
-        self._wound_info = dict(zip(names, ops.tensor(values).unbind(0)))
-        self._wound_info.update(
-            sector=ops.tensor(sector), half=ops.tensor(half_of_sector(sector)),
-            perforations=ops.tensor(ops.copy(w["internal_perforations"])),
-        )
+        self._wound_values = ops.nan_to_num(ops.astype(ops.cat([ops.rad2deg(phi)[None], lengths * 1e3]), ops.float32), nan=0.0)
+        self._wound_indices = ops.stack([sector, half_of_sector(sector), ops.astype(w["internal_perforations"], ops.int64)])
 
     def _blade_angle_deg(self):
         """(B,) angle (degrees) between the blade's plane and the iris plane: that of its face normal to the axis
