@@ -47,17 +47,22 @@ def test_isin_of_one_value_equals_numpys():
 
 def test_one_segment_fast_paths_equal_the_general_ones():
     # One env (the CPU's usual case) takes shortcuts in segment_sum and index_max/min; they must agree with the
-    # general NumPy path and with torch.
+    # general NumPy path (two segments, one of them empty) and with torch.
     rng = np.random.default_rng(0)
     values = rng.normal(size=(50, 3))
     idx = np.zeros(50, dtype=np.int64)
-    general = np.stack([np.bincount(idx, weights=values[:, j], minlength=1) for j in range(3)], 1)
-    assert np.allclose(NumpyOps.segment_sum(values, idx, 1), general, rtol=1e-14, atol=1e-14)
+    for v in (values, values.astype(np.float32)):
+        one = NumpyOps.segment_sum(v, idx, 1)
+        assert one.dtype == np.float64 and one.shape == (1, 3)
+        assert np.allclose(one, NumpyOps.segment_sum(v, idx, 2)[:1], rtol=1e-12, atol=1e-12)
     assert NumpyOps.segment_sum(values[:0], idx[:0], 1).tolist() == [[0.0, 0.0, 0.0]]
     for name, start in (("index_max", -np.inf), ("index_min", np.inf)):
         for v in (values[:, 0], values[:0, 0], np.array([np.nan, 1.0])):
             out = np.full(1, start)
             getattr(NumpyOps, name)(out, idx[: len(v)], v)
+            general = np.full(2, start)  # two segments: the general path
+            with np.errstate(invalid="ignore"):  # (ufunc.at warns of the NaN that it propagates)
+                getattr(NumpyOps, name)(general, idx[: len(v)], v)
             ref = torch.full((1,), start, dtype=torch.float64)
             getattr(arrays.TorchOps, name)(ref, torch.from_numpy(idx[: len(v)]), torch.from_numpy(v))
-            assert np.array_equal(out, ref.numpy(), equal_nan=True), (name, v)
+            assert np.array_equal(out, general[:1], equal_nan=True) and np.array_equal(out, ref.numpy(), equal_nan=True), (name, v)

@@ -205,8 +205,7 @@ def test_an_info_kept_does_not_change_as_the_env_steps_on():
     for (_, _, info), snapshot in zip(steps, snapshots, strict=True):
         assert info.keys() == snapshot.keys()
         for key, value in info.items():
-            if key != "elapsed_steps":  # ManiSkill's own entry: its step counter itself on the CPU sim
-                assert torch.equal(value, snapshot[key]), key
+            assert torch.equal(value, snapshot[key]), key
     env.close()
 
 

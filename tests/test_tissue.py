@@ -110,6 +110,19 @@ def test_eye_grid_holds_every_solid_voxel_of_the_front_of_the_eye(eye_grid):
     assert torch.equal(centres_ids >= 0, solid)
 
 
+def test_run_open_never_joins_runs_across_columns():
+    # nz = 2: column 0 holds k = 0..1, column 1 starts at k = 0 (the next key, but not above it); column 2 holds
+    # two tissues, one on the other (touching).
+    keys, lengths = torch.tensor([0, 2, 4, 5]), torch.tensor([2, 1, 1, 1], dtype=torch.int32)
+    grid = VoxelGrid(
+        0.1e-3, torch.zeros(3, dtype=torch.float64), (1, 3, 2), keys, lengths,
+        torch.tensor([int(Tissue.CORNEA_STROMA)] * 3 + [int(Tissue.CORNEA_EPITHELIUM)], dtype=torch.uint8),
+        torch.cumsum(lengths.to(torch.int64), 0) - lengths.to(torch.int64),
+    )
+    both = OPEN_BELOW | OPEN_ABOVE
+    assert grid.run_open.tolist() == [both, both, OPEN_BELOW, OPEN_ABOVE]
+
+
 # ------------------------------------------------------------------------------------------- cutting
 
 def test_run_open_marks_the_runs_whose_ends_are_tissue_surfaces(eye_grid):

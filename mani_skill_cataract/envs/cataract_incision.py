@@ -581,9 +581,10 @@ class CataractIncisionEnv(BaseEnv):
             chamber_depth_mm=v(self._chamber_depth) * 1e3, blade_angle_deg=self._blade_angle_deg(),
         )
         info = {k: ops.tensor(x) for k, x in values.items()}
-        # The stage and the wound's entries change seldom: copies of them (cat copies), never the same data twice.
-        info.update(zip(("stage",) + WOUND_INDEX_KEYS, ops.tensor(ops.cat([v(self._stage_index)[None], self._wound_indices])).unbind(0)))
+        # The stage and the wound's entries change seldom: copies of them, never the same data twice.
+        info["stage"] = ops.tensor(ops.copy(v(self._stage_index)))
         info.update(zip(WOUND_VALUE_KEYS, ops.tensor(ops.copy(self._wound_values)).unbind(0)))
+        info.update(zip(WOUND_INDEX_KEYS, ops.tensor(ops.copy(self._wound_indices)).unbind(0)))
         info.update(zip(self._flag_keys, ops.tensor(flags).unbind(0)))
         info.update(zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), ops.tensor(counts).unbind(0)))
         info["tissue_stress_m3"] = ops.tensor(ops.astype(v(t.stress_m3), ops.float32))
@@ -648,6 +649,7 @@ class CataractIncisionEnv(BaseEnv):
         self._terminal_flags = index(TECHNIQUE_FLAGS.index(f) for f in self.technique_rules.terminal_flags)
         if hasattr(self, "_surface"):
             self._surface = {name: tuple(self._array(x) for x in pair) for name, pair in self._surface.items()}
+            self._refresh_wound_info()  # its arrays, in the new kind
 
     def _array(self, x):
         """``x`` (a torch tensor, a NumPy array or a sequence of ints) as an array of ``self._ops``."""

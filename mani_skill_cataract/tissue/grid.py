@@ -5,7 +5,7 @@ through the iris to the front of the lens. Only solid tissue is stored (fluids a
 runs: along each vertical column of voxels, consecutive voxels of one tissue form a run. Every stored voxel has
 an id, contiguous within a run, so per-environment state is one bit per id. The tissue is a thin shell, so this
 is small: at 0.05 mm the default eye has 1.9M tissue voxels (0.23 MB of bits per environment), at 0.01 mm 242M
-(29 MB per environment; the runs and their column index, shared by all environments, take 181 MB). Measured by
+(29 MB per environment; the runs and their column index, shared by all environments, take 189 MB). Measured by
 benchmarks/tissue_step.py.
 """
 from __future__ import annotations
