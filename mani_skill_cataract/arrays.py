@@ -129,6 +129,18 @@ def _forget_view(key: int, _ref, views: dict = _VIEWS) -> None:
     views.pop(key, None)  # (bound early: a callback at interpreter exit may find the module's globals gone)
 
 
+def _index_reduce(ufunc):
+    """``out[idx] = ufunc(out[idx], values)`` in place over repeated indices, for ``np.maximum`` or ``np.minimum``."""
+
+    def reduce_at(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
+        if len(out) == 1 and len(values):  # one env: every index is 0 (ufunc.at costs several reductions)
+            out[0] = ufunc(out[0], ufunc.reduce(values))
+        else:
+            ufunc.at(out, idx, values)
+
+    return reduce_at
+
+
 class NumpyOps:
     """NumPy on views of CPU tensors."""
 
@@ -144,19 +156,7 @@ class NumpyOps:
         # One value (one CPU env): a comparison, a twentieth of np.isin's cost
         return a == values[0] if len(values) == 1 else np.isin(a, values)
 
-    @staticmethod
-    def index_max(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
-        if len(out) == 1 and len(values):  # one env: every index is 0 (ufunc.at costs several reductions)
-            out[0] = np.maximum(out[0], values.max())
-        else:
-            np.maximum.at(out, idx, values)
-
-    @staticmethod
-    def index_min(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
-        if len(out) == 1 and len(values):
-            out[0] = np.minimum(out[0], values.min())
-        else:
-            np.minimum.at(out, idx, values)
+    index_max, index_min = staticmethod(_index_reduce(np.maximum)), staticmethod(_index_reduce(np.minimum))
 
     @staticmethod
     def segment_sum(values: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The array shim's NumPy side: views kept on tensors, and its one-value and one-segment fast paths."""
+"""The array shim's NumPy side: a view kept per live tensor, and its one-value and one-segment fast paths."""
 from __future__ import annotations
 
 import copy

@@ -123,8 +123,6 @@ def test_run_open_never_joins_runs_across_columns():
     assert grid.run_open.tolist() == [both, both, OPEN_BELOW, OPEN_ABOVE]
 
 
-# ------------------------------------------------------------------------------------------- cutting
-
 def test_run_open_marks_the_runs_whose_ends_are_tissue_surfaces(eye_grid):
     # Against a lookup of the voxel right above each run's top and right below its bottom.
     h = eye_grid.voxel_size_m
@@ -135,6 +133,8 @@ def test_run_open_marks_the_runs_whose_ends_are_tissue_surfaces(eye_grid):
     assert torch.equal((eye_grid.run_open & OPEN_BELOW) > 0, ~below)
     assert above.any() and below.any() and not above.all()  # touching runs (a tissue boundary in a column) exist
 
+
+# ------------------------------------------------------------------------------------------- cutting
 @pytest.mark.parametrize("h_mm", [0.05, 0.02])
 def test_a_straight_plunge_removes_the_blades_footprint(h_mm):
     """Tip first into a slab: the front edges sweep the part of the blade's plane inside the slab, one voxel thick.
