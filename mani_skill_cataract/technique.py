@@ -2,7 +2,8 @@
 
 The high-poly stage of ``CataractIncision-v1`` checks these rules every step; each raised flag is punished in the
 dense reward once, on the step it is first raised, stays raised for the rest of the episode, and denies success.
-Flags listed in ``terminal_flags`` also end the episode as a failure (a terminal complication). The thresholds are
+Flags listed in ``terminal_flags`` also end the episode as a failure (a terminal complication), and so does a
+gross tear (:meth:`TechniqueRules.gross_tear`). The thresholds are
 env kwargs (``gym.make(..., technique_rules=dict(tunnel_length_mm=(1.75, 2.5)))``).
 
 =========================  ==========================================================================================
@@ -26,8 +27,11 @@ flag                       raised when (default threshold) - clinical reason
 ``multiple_perforations``  more than ``max_perforations`` = 1 separate opening of the posterior cornea, judged once the
                            blade has left the opened wound (while it crosses Descemet's membrane the opening is still
                            forming) - a ragged internal wound, Descemet detachment
-``blunt_tear``             any tissue torn by the blade's blunt parts instead of cut by its edge (terminal by
-                           default)
+``blunt_tear``             tissue torn by the blade's blunt parts instead of cut by its edge over more than
+                           ``blunt_tear_area_mm2`` = 0.25 mm^2 of the blade (a 0.5 mm notch; a hand's 40 um tremor
+                           tears scattered voxels over up to ~0.15 mm^2) - a ragged wound that leaks; past
+                           ``gross_tear_area_mm2`` = 0.5 mm^2 (pushed face first, twisted in the tunnel) the
+                           episode fails
 =========================  ==========================================================================================
 
 Measurements are exact to the voxel model's resolution: widths carry an allowance of ``WIDTH_ALLOWANCE_VOXELS``
@@ -77,15 +81,17 @@ class TechniqueRules:
     blade_angle_deg: tuple[float, float] = (10.0, 40.0)
     max_chamber_depth_mm: float = 1.5
     max_perforations: int = 1
-    terminal_flags: tuple[str, ...] = ("chamber_too_deep", "blunt_tear")
+    blunt_tear_area_mm2: float = 0.25
+    gross_tear_area_mm2: float = 0.5
+    terminal_flags: tuple[str, ...] = ("chamber_too_deep",)
 
     def __post_init__(self):
         for name in ("entry_band_mm", "tunnel_length_mm", "blade_angle_deg"):
             object.__setattr__(self, name, _pair(name, getattr(self, name)))
-        for name in ("max_wound_excess_mm", "max_chamber_depth_mm"):
+        for name in ("max_wound_excess_mm", "max_chamber_depth_mm", "blunt_tear_area_mm2", "gross_tear_area_mm2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"technique rule {name}={v!r} is not accepted; give a finite number >= 0 (mm)")
+                raise ValueError(f"technique rule {name}={v!r} is not accepted; give a finite number >= 0")
         if not (isinstance(self.max_perforations, int) and self.max_perforations >= 1):
             raise ValueError(f"technique rule max_perforations={self.max_perforations!r} is not accepted; give an int >= 1")
         terminal = (self.terminal_flags,) if isinstance(self.terminal_flags, str) else tuple(self.terminal_flags)
@@ -122,14 +128,15 @@ class TechniqueRules:
         tip_in_cornea: torch.Tensor,
         perforations: torch.Tensor,
         chamber_depth_m: torch.Tensor,
-        torn: torch.Tensor,
+        torn_area_m2: torch.Tensor,
     ) -> torch.Tensor:
         """(B, len(TECHNIQUE_FLAGS)) bool: the rules broken by the current state (NaN measurements break none).
 
         ``opened``: the internal opening has reached its full size (the chamber is entered); the tunnel is only
         judged from then on, as it is still growing before; ``withdrawn``: the blade has left the opened wound.
         ``entry_inside_limbus_m``: the limbus radius minus the
-        external opening centre's radius (NaN without one). Torch tensors, or NumPy arrays (the env's views of its
+        external opening centre's radius (NaN without one); ``torn_area_m2``: the blade area that has torn tissue
+        (:attr:`~mani_skill_cataract.tissue.TissueModel.torn_area_m2`). Torch tensors, or NumPy arrays (the env's views of its
         state on the CPU), answered in the same kind.
         """
         mm = 1e-3
@@ -145,6 +152,10 @@ class TechniqueRules:
             "blade_angle": tip_in_cornea & (perforations == 0) & ((blade_angle_deg < lo_deg) | (blade_angle_deg > hi_deg)),
             "chamber_too_deep": chamber_depth_m > self.max_chamber_depth_mm * mm,
             "multiple_perforations": withdrawn & (perforations > self.max_perforations),
-            "blunt_tear": torn > 0,
+            "blunt_tear": torn_area_m2 > self.blunt_tear_area_mm2 * mm**2,
         }
         return ops_of(opened).stack([flags[f] for f in TECHNIQUE_FLAGS], -1)
+
+    def gross_tear(self, torn_area_m2):
+        """(B,) bool: a tear so large that it ends the episode as a failure (torch or NumPy, as given)."""
+        return torn_area_m2 > self.gross_tear_area_mm2 * 1e-6

@@ -47,8 +47,8 @@ SIZE = 128
 STATE_DIM = 6 + 6 + 7 + 1 + 15 + 15 + 1  # qpos, qvel, tcp_pose, edge distance, tissue removed + stress, tip depth
 TARGETS = ["right_1", "left_2"]  # drawn per episode: the state must carry the draw
 # info keys that describe the wound and the task so far (the per-step counts and the stress are of the last
-# step only: a restored state has had no step yet, so they read zero).
-STEP_ONLY_INFO = ("elapsed_steps", "tissue_cut_step", "tissue_torn_step", "tissue_stress_m3")
+# step only: a restored state has had no step yet, so they read zero; the elastic load relaxes within a step).
+STEP_ONLY_INFO = ("elapsed_steps", "tissue_cut_step", "tissue_torn_step", "tissue_stress_m3", "tissue_indentation_mm")
 
 
 def _assert_same_tree(a, b, exact=True):

@@ -187,5 +187,32 @@ def test_tilted_withdrawal_widens_the_external_wound(env_for):
 
 def test_blunt_push_tears_and_cuts_nothing(env_for):
     info = _bad(env_for, "blunt_push")
-    assert bool(info["technique_blunt_tear"]) and bool(info["fail"])
+    assert bool(info["technique_blunt_tear"]) and bool(info["fail"])  # a gross tear: the episode fails
     assert int(info["tissue_torn"].sum()) > 0 and int(info["tissue_cut"].sum()) == 0
+    assert float(info["tissue_torn_area_mm2"]) > 0.5
+
+
+def test_twisting_the_blade_in_the_tunnel_tears_and_does_not_succeed(env_for):
+    info = _bad(env_for, "twisted_in_tunnel")
+    assert int(info["tissue_torn"].sum()) > 0
+
+
+# ------------------------------------------------------------------------------------------------- a real hand
+def test_a_trembling_hand_completes_the_high_poly_incision(env_for):
+    """40 um and 0.4 deg of tremor per axis while the edge is in the eye, a hand's: the tissue deforms around the
+    trembling blade instead of tearing (`benchmarks/robustness.py` measures the rate over many seeds)."""
+    env = env_for("high_poly", target_sector=1)
+    outcomes = []
+    for seed in range(4):
+        params = SurgeonParams(seed=seed, tremor_m=40e-6, tremor_rad=math.radians(0.4))
+        info = run_episode(env, seed, params)["info"]
+        outcomes.append((bool(info["success"]), float(info["tissue_torn_area_mm2"])))
+    assert sum(ok for ok, _ in outcomes) >= 3, outcomes
+    assert all(area < 0.5 for _, area in outcomes), outcomes  # no gross tear
+
+
+def test_the_surgeon_follows_its_plan_through_noise_in_every_phase(env_for):
+    """Closed loop: a tremor in the approach and descent too only slows it (it used to wait for an exact arrival)."""
+    env = env_for("high_poly", target_sector=4)
+    params = SurgeonParams(seed=1, tremor_m=10e-6, tremor_rad=math.radians(0.1), tremor_everywhere=True)
+    _assert_good(env, run_episode(env, 1, params))

@@ -73,7 +73,7 @@ def _measurements(**changes):
         tunnel_length_m=torch.tensor([1.9e-3]), external_width_m=torch.tensor([2.8e-3]),
         internal_width_m=torch.tensor([2.5e-3]), blade_width_m=2.75e-3, voxel_size_m=0.05e-3,
         blade_angle_deg=torch.tensor([25.0]), tip_in_cornea=torch.tensor([True]),
-        perforations=torch.tensor([1]), chamber_depth_m=torch.tensor([0.5e-3]), torn=torch.tensor([0]),
+        perforations=torch.tensor([1]), chamber_depth_m=torch.tensor([0.5e-3]), torn_area_m2=torch.tensor([0.2e-6]),
     )
     m.update({k: v if k in ("blade_width_m", "voxel_size_m") else torch.tensor([v]) for k, v in changes.items()})
     return m
@@ -93,7 +93,7 @@ def _measurements(**changes):
         (dict(blade_angle_deg=50.0, perforations=0), "blade_angle"),
         (dict(chamber_depth_m=1.6e-3), "chamber_too_deep"),
         (dict(perforations=2), "multiple_perforations"),
-        (dict(torn=1), "blunt_tear"),
+        (dict(torn_area_m2=0.3e-6), "blunt_tear"),
     ],
 )
 def test_each_rule_raises_its_flag_only(change, flag):
@@ -249,6 +249,20 @@ def test_high_poly_rules_deny_success_and_punish_once():
         previous = now
     assert previous.sum() == 2
     env.close()
+
+
+def test_a_tear_is_flagged_past_a_clinical_size_and_fails_only_when_gross():
+    rules = TechniqueRules()
+    blunt = TECHNIQUE_FLAGS.index("blunt_tear")
+    area = torch.tensor([0.0, 0.2e-6, 0.3e-6, 0.6e-6])  # m^2: none, scattered (a trembling hand), a notch, gross
+    clean = {k: v.expand(4) if torch.is_tensor(v) else v for k, v in _measurements().items()}
+    flagged = rules.violations(**{**clean, "torn_area_m2": area})[:, blunt]
+    assert not rules.violations(**clean).any()
+    assert flagged.tolist() == [False, False, True, True]
+    assert rules.gross_tear(area).tolist() == [False, False, False, True]
+    assert "blunt_tear" not in rules.terminal_flags
+    with pytest.raises(ValueError, match=r"gross_tear_area_mm2=-1 is not accepted; give a finite number >= 0"):
+        TechniqueRules(gross_tear_area_mm2=-1)
 
 
 def test_terminal_flag_fails_the_episode():

@@ -1,4 +1,4 @@
-"""The voxel tissue model: grid storage and lookup, sharp-edge cutting, blunt stress and tearing."""
+"""The voxel tissue model: grid storage and lookup, sharp-edge cutting, elastic blunt contact and tearing."""
 from __future__ import annotations
 
 import copy
@@ -14,24 +14,26 @@ from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissu
 from mani_skill_cataract.rotations import rotation_vector_to_quaternion
 from mani_skill_cataract.tissue.grid import OPEN_ABOVE, OPEN_BELOW, STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
 from mani_skill_cataract.arrays import BACKENDS, resolve_backend
-from mani_skill_cataract.tissue.model import TissueModel
+from mani_skill_cataract.tissue.model import ELASTIC_LIMIT_M, TissueModel
 
 MM = 1e-3
 BLADE = BladeGeometry.from_width_mm(2.75)
 IDENTITY = [1.0, 0.0, 0.0, 0.0]
 
 
-def slab_grid(h: float, label: Tissue = Tissue.CORNEA_STROMA) -> VoxelGrid:
-    """A slab x in [0, 3] mm, |y| <= 2 mm, |z| <= 0.5 mm of one tissue, in a box with air around it."""
-    lo = torch.tensor([-1.0, -2.5, -0.6]) * MM
-    shape = tuple(int(round(v / h)) for v in (4.0 * MM, 5.0 * MM, 1.2 * MM))
+def slab_grid(h: float, label: Tissue = Tissue.CORNEA_STROMA, half_thickness_mm: float = 0.5) -> VoxelGrid:
+    """A slab x in [0, 3] mm, |y| <= 2 mm, |z| <= 0.5 mm (or ``half_thickness_mm``) of one tissue, in a box with
+    air around it."""
+    t = half_thickness_mm * MM
+    lo = torch.tensor([-1.0 * MM, -2.5 * MM, -t - 0.1 * MM])
+    shape = tuple(int(round(v / h)) for v in (4.0 * MM, 5.0 * MM, 2 * t + 0.2 * MM))
 
     def labels(p):
-        inside = (p[:, 0] >= 0) & (p[:, 0] <= 3 * MM) & (p[:, 1].abs() <= 2 * MM) & (p[:, 2].abs() <= 0.5 * MM)
+        inside = (p[:, 0] >= 0) & (p[:, 0] <= 3 * MM) & (p[:, 1].abs() <= 2 * MM) & (p[:, 2].abs() <= t)
         return torch.where(inside, int(label), int(Tissue.AIR)).to(torch.uint8)
 
     def candidates(x, y):
-        return torch.tensor([[-0.6 * MM, 0.6 * MM]], dtype=torch.float64).expand(len(x), 1, 2)
+        return torch.tensor([[-t - 0.1 * MM, t + 0.1 * MM]], dtype=torch.float64).expand(len(x), 1, 2)
 
     return VoxelGrid.from_columns(h, lo, shape, labels, candidates)
 
@@ -170,25 +172,68 @@ def test_the_same_plunge_at_the_maximum_speed_leaves_no_gap():
     assert bool((ids >= 0).all()) and bool(fast.is_removed(torch.zeros_like(ids), ids).all())
 
 
-def test_a_blade_pressed_face_first_cuts_nothing_and_tears_past_the_threshold():
+def test_a_blade_pressed_face_first_cuts_nothing_and_tears_past_the_elastic_limit():
+    """The level blade lowered face first into a 1 mm slab: its samples indent the slab by their depth (the air
+    above is the nearest free space) and it tears where that passes the stroma's elastic limit, not before."""
     grid = slab_grid(0.05 * MM)
     model = TissueModel(grid, BLADE, 1)
-    # Level but for a slight pitch, so the face meets the slab's top gradually as it descends.
-    pitch = 0.05
-    q = [math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0]
-    threshold = model.tear_threshold_m3[Tissue.CORNEA_STROMA].item()
+    h, limit = grid.voxel_size_m, ELASTIC_LIMIT_M[Tissue.CORNEA_STROMA]
+    assert 0.2 * MM < limit < 0.3 * MM  # 0.26 mm: rupture strain 0.3 over 0.55 mm, shared with the globe
     history = []
-    z = 0.56 * MM
-    for _ in range(20):
-        model.step(pose(2.5 * MM, 0, z, q), pose(2.5 * MM, 0, z - 0.01 * MM, q))
+    z = 0.52 * MM
+    for _ in range(45):
+        model.step(pose(2.5 * MM, 0, z), pose(2.5 * MM, 0, z - 0.01 * MM))
         z -= 0.01 * MM
-        history.append((model.stress_m3[0, Tissue.CORNEA_STROMA].item(), int(model.step_torn.sum())))
+        depth = 0.5 * MM - z
+        history.append((depth, model.indentation_m[0, Tissue.CORNEA_STROMA].item(), int(model.step_torn.sum()),
+                        model.stress_m3[0, Tissue.CORNEA_STROMA].item()))
     assert int(model.cut_count.sum()) == 0
-    assert any(0 < s <= threshold and torn == 0 for s, torn in history)  # pressing below the threshold: intact
-    first_tear = next(i for i, (_, torn) in enumerate(history) if torn > 0)
-    assert history[first_tear][0] > threshold
-    assert all(torn == 0 for _, torn in history[:first_tear])
+    for depth, indentation, torn, stress in history:
+        if depth < limit - h:  # elastic: deformed, nothing removed, the load as deep as the blade
+            assert torn == 0 and abs(indentation - depth) <= h, (depth, indentation)
+            assert depth < h or stress > 0
+    # It gives way where its limit is passed (within a voxel), the load capped there; torn voxels are free space
+    # for the samples around them after that.
+    depth, indentation, _, _ = next(row for row in history if row[2] > 0)
+    assert limit - h <= depth <= limit + h and indentation == pytest.approx(limit)
     assert int(model.torn_count[0, Tissue.CORNEA_STROMA]) > 0
+
+
+@pytest.mark.parametrize("h_mm", [0.1, 0.05, 0.02])
+def test_a_blade_off_its_slit_by_a_tremor_deforms_the_tissue_and_tears_it_only_far_past(h_mm):
+    """A blade 2 mm into the slab, then moved along its face normal and back: offsets the size of a hand's tremor
+    (50 and 150 um) deform the tissue by about as much and tear nothing, and the load relaxes when the blade goes
+    back; 0.4 mm, past the elastic limit (in a slab thick enough that the surface is farther), tears. The same at
+    every voxel size."""
+    grid = slab_grid(h_mm * MM, half_thickness_mm=1.0)
+    model = TissueModel(grid, BLADE, 1)
+    h, z = grid.voxel_size_m, layer_centre_z(grid, 0.0)
+    plunge(model, z, -0.5 * MM, 2.0 * MM, 0.1 * MM)
+    assert int(model.torn_count.sum()) == 0
+    at = pose(2.0 * MM, 0, z)
+    for offset in (50e-6, 150e-6, -150e-6):
+        model.step(at, pose(2.0 * MM, 0, z + offset))
+        indentation = model.indentation_m[0, Tissue.CORNEA_STROMA].item()
+        assert int(model.step_torn.sum()) == 0 and int(model.step_cut.sum()) == 0
+        assert abs(indentation - abs(offset)) <= h, (offset, indentation)
+        model.step(pose(2.0 * MM, 0, z + offset), at)
+        assert model.stress_m3.sum().item() == 0.0  # relaxed: back in its slit
+    model.step(at, pose(2.0 * MM, 0, z + 0.4e-3))
+    assert int(model.step_torn[0, Tissue.CORNEA_STROMA]) > 0 and int(model.step_cut.sum()) == 0
+    # The torn area is counted in blade area, the same at every voxel size: most of the plate's part in the slab.
+    assert 1.0e-6 < model.torn_area_m2.item() < 6.0e-6
+
+
+def test_bad_elastic_limits_are_refused_with_what_is_accepted():
+    grid = slab_grid(0.1 * MM)
+    with pytest.raises(ValueError, match=r"elastic_limit_m key 'BONE' is not a tissue; accepted: \['CORNEA_EPITHELIUM'"):
+        TissueModel(grid, BLADE, 1, elastic_limit_m={"BONE": 1e-4})
+    with pytest.raises(ValueError, match=r"elastic_limit_m\[CORNEA_STROMA\]=-1.0 is not accepted; give an indentation"):
+        TissueModel(grid, BLADE, 1, elastic_limit_m={"CORNEA_STROMA": -1.0})
+    with pytest.raises(ValueError, match=r"elastic_limit_m key 'AQUEOUS' is not a stored tissue"):
+        TissueModel(grid, BLADE, 1, elastic_limit_m={"AQUEOUS": 1e-4})
+    model = TissueModel(grid, BLADE, 1, elastic_limit_m={Tissue.CORNEA_STROMA: 0.0, "IRIS": 1e-4})
+    assert model.elastic_limit_m[Tissue.CORNEA_STROMA] == 0.0 and model.elastic_limit_m[Tissue.IRIS] == 1e-4
 
 
 def test_reset_clears_only_the_given_environments():

@@ -20,13 +20,14 @@ Keyword arguments (beyond ManiSkill's):
   eye every episode. Meshes and voxel grids of eyes other than the default are generated once and cached.
 - ``voxel_size_m``: edge of the soft tissue model's voxels (default 0.05 mm; the reference paper used 0.01 mm;
   ``None`` switches the model off, and with it the task: the reward mode must then be ``"none"``, its default).
-  ``tear_threshold_m3``: per-tissue overrides of the tearing thresholds.
+  ``elastic_limit_m``: per-tissue overrides (m) of the blunt indentation a tissue takes before it tears.
 
 Tissue (see :mod:`mani_skill_cataract.tissue`): each step the blade's sharp edges cut the voxels they sweep and
-its blunt parts press on intact tissue, tearing it past a threshold. ``info`` holds, per tissue label (columns
+its blunt parts press on intact tissue, which deforms elastically and tears only past its elastic limit. ``info`` holds, per tissue label (columns
 indexed by :class:`~mani_skill_cataract.anatomy.Tissue`), ``tissue_cut`` and ``tissue_torn`` (voxels, cumulative),
-``tissue_cut_step`` and ``tissue_torn_step`` (this step) and ``tissue_stress_m3`` (blade volume pressing on
-intact tissue now). The cut state is part of the env state (``get_state_dict()["tissue"]``).
+``tissue_cut_step`` and ``tissue_torn_step`` (this step), ``tissue_stress_m3`` (tissue volume the blunt parts
+displace now) and ``tissue_indentation_mm`` (their deepest indentation now), and ``tissue_torn_area_mm2`` (blade
+area that has torn tissue, all tissues). The cut state is part of the env state (``get_state_dict()["tissue"]``).
 
 Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternion of the blade tip) and
 ``edge_to_eye_distance_m`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
@@ -95,6 +96,7 @@ from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
+from mani_skill_cataract.tissue.model import check_elastic_limits
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
 from mani_skill_cataract.tissue.wound import OPENINGS, measure_opening, measure_openings, surface_voxels, tunnel_length, wound_geometry
@@ -155,7 +157,7 @@ class CataractIncisionEnv(BaseEnv):
         eye_params: dict[str, Any] | None = None,
         randomize_anatomy: bool = False,
         voxel_size_m: float | None = DEFAULT_VOXEL_SIZE_M,
-        tear_threshold_m3: dict | None = None,
+        elastic_limit_m: dict | None = None,
         target_sector: int | str | list | None = None,
         sector_layout: str = "symmetric",
         observe_target: bool = False,
@@ -198,7 +200,7 @@ class CataractIncisionEnv(BaseEnv):
             reconfiguration_freq = 1 if kwargs.get("num_envs", args[0] if args else 1) == 1 else 0
         self.eye: Eye | None = None
         self.voxel_size_m = None if voxel_size_m is None else check_voxel_size(voxel_size_m)
-        self.tear_threshold_m3 = {Tissue[k] if isinstance(k, str) else Tissue(k): float(v) for k, v in (tear_threshold_m3 or {}).items()}
+        self.elastic_limit_m = check_elastic_limits(elastic_limit_m)
         self.tissue: TissueModel | None = None
         self.target_sectors = check_sectors(target_sector)
         self.sector_layout = SectorLayout.named(sector_layout)
@@ -315,7 +317,7 @@ class CataractIncisionEnv(BaseEnv):
                     "randomize_anatomy with num_envs > 1 needs voxel_size_m=None: parallel envs share one voxel grid"
                 )
             grid = grid_for_eye(params[0], self.voxel_size_m, device=self.device, cache=not self.randomize_anatomy)
-            self.tissue = TissueModel(grid, self.agent.blade, self.num_envs, self.device, self.tear_threshold_m3)
+            self.tissue = TissueModel(grid, self.agent.blade, self.num_envs, self.device, self.elastic_limit_m)
             self._allocate_task_state()
             if self._render_device is not None and self._draws_wound:
                 self._build_wound_tiles(params[0], grid)
@@ -575,8 +577,12 @@ class CataractIncisionEnv(BaseEnv):
         opened = ops.copy(v(self._opened))
         complete = opened if self.stage == "low_poly" else opened & (v(self.edge_to_eye_distance()) > 0)  # high: withdrawn too
         target = ops.copy(v(self._target))
+        torn_area = counts[1].sum(1) * t.blunt_spacing_m**2  # m^2 (TissueModel.torn_area_m2)
+        fail = wrong | flags[self._terminal_flags].any(0)
+        if self.stage == "high_poly":
+            fail = fail | self.technique_rules.gross_tear(torn_area)
         values = dict(
-            success=complete & ~wrong & ~flags.any(0), fail=wrong | flags[self._terminal_flags].any(0),
+            success=complete & ~wrong & ~flags.any(0), fail=fail,
             target_sector=target, in_target_sector=self._wound_indices[0] == target, incision_opened=opened,
             chamber_depth_mm=v(self._chamber_depth) * 1e3, blade_angle_deg=self._blade_angle_deg(),
         )
@@ -588,6 +594,8 @@ class CataractIncisionEnv(BaseEnv):
         info.update(zip(self._flag_keys, ops.tensor(flags).unbind(0)))
         info.update(zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), ops.tensor(counts).unbind(0)))
         info["tissue_stress_m3"] = ops.tensor(ops.astype(v(t.stress_m3), ops.float32))
+        info["tissue_indentation_mm"] = ops.tensor(ops.astype(v(t.indentation_m) * 1e3, ops.float32))
+        info["tissue_torn_area_mm2"] = ops.tensor(ops.astype(torn_area * 1e6, ops.float32))
         return info
 
     # ---------------------------------------------------------------------------------------------- reward
@@ -767,7 +775,7 @@ class CataractIncisionEnv(BaseEnv):
             external_width_m=w["external_width_m"], internal_width_m=w["internal_width_m"],
             blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_deg=self._blade_angle_deg(),
             tip_in_cornea=in_cornea, perforations=w["internal_perforations"], chamber_depth_m=chamber_depth,
-            torn=v(t.torn_count).sum(1),
+            torn_area_m2=v(t.torn_count).sum(1) * t.blunt_spacing_m**2,
         )
         flags = v(self._flags)
         new_flags[...] = now & ~flags
@@ -828,7 +836,7 @@ class CataractIncisionEnv(BaseEnv):
         t.removed[idx] = rows(tissue["removed"], torch.int16).view(torch.int32)
         t.cut_count[idx] = rows(tissue["cut"], torch.int64)
         t.torn_count[idx] = rows(tissue["torn"], torch.int64)
-        for x in (t.step_cut, t.step_torn, t.stress_m3, self._new_flags):
+        for x in (t.step_cut, t.step_torn, t.stress_m3, t.indentation_m, self._new_flags):
             x[idx] = 0
         envs = torch.arange(self.num_envs) if env_idx is None else torch.as_tensor(env_idx)
         self._repaint_wound(envs.tolist())

@@ -25,11 +25,17 @@ Phases (per env): ``approach`` (travel to a pose ``clearance`` above the pre-ent
 tip-down, to the incision azimuth: the tool's body stays above its tip, so nothing of it can touch the eye),
 ``descend`` (straight down to the pre-entry pose while pitching tip-up about the horizontal axis across the
 radius: the body swings outward, over the sclera, which falls away faster than the blade), ``insert`` (touch
-down, tunnel and enter the chamber: one straight advance along the blade's axis, with no turn once in tissue:
-the slit the edges cut is one voxel thick, so turning would press the faces into intact tissue and tear it),
+down, tunnel and enter the chamber: one straight advance along the blade's axis, with no turn once in tissue),
 ``withdraw`` (back along the same line to the pre-entry pose, outside the eye) and ``hold`` (zero action). In
 the low-poly stage the env ends the episode (success) when the wound opens, during ``insert``; in the high-poly
 stage when the blade is back out of the eye, during ``withdraw``.
+
+The surgeon is closed-loop: every step it reads the tool's pose and aims at the next point of its plan, so a
+disturbance (a hand's tremor, noise on its actions) is corrected on the next step rather than carried along.
+A phase ends when its goal is reached within :data:`ARRIVAL_TOLERANCE_M` and :data:`ARRIVAL_TOLERANCE_RAD`; the
+straight-line phases correct any drift off their line on every step. ``tremor_m`` / ``tremor_rad`` give it a hand
+tremor of its own: a zero-mean displacement of the tool from its plan, drawn afresh every step (seeded), while the
+edge is in the eye or, with ``tremor_everywhere``, in every phase.
 
 Defects, for tests and for demonstrations of bad technique, are parameters of the same surgeon (see
 :data:`BAD_INCISIONS`).
@@ -68,6 +74,10 @@ _CHECK_STEP_M = 0.05e-3
 _CHECK_SPACING_M = 0.1e-3
 # What the blade may touch: cutting the limbus raises entry_too_posterior (high poly) or fails (low poly).
 _ALLOWED = (int(Tissue.AIR), int(Tissue.AQUEOUS), *(int(t) for t in CORNEA_LAYERS))
+# A phase's goal counts as reached this near (a trembling hand never lands on a point exactly; in the air and on
+# the incision's line, where every step corrects again, this is precision enough).
+ARRIVAL_TOLERANCE_M = 0.05e-3
+ARRIVAL_TOLERANCE_RAD = math.radians(0.5)
 _CORNEA = tuple(int(t) for t in CORNEA_LAYERS)
 
 
@@ -96,6 +106,12 @@ class SurgeonParams:
         clearance_m: the approach travels this far above the corneal apex (or the pre-entry pose, if higher).
         withdraw_yaw_rad: turn of the blade in its own plane spread over the withdrawal (a defect: widens the
             wound).
+        tunnel_roll_rad: twist of the blade about its own axis at the deepest point, held on the way out (a defect:
+            its sides press into the tunnel's roof and floor and tear them).
+        tremor_m: standard deviation per axis (m) of the hand's tremor: the tool's displacement from the plan, drawn
+            afresh (seeded) every step.
+        tremor_rad: standard deviation per axis (rad) of the tremor's rotation about the tip.
+        tremor_everywhere: tremble in every phase; otherwise only while the sharp edge is in the eye.
         blunt_push_m: if > 0, instead of incising, press the blade's flat face this far into the cornea at the
             entry point and lift it off again (a defect: tears, cuts nothing).
     """
@@ -114,7 +130,11 @@ class SurgeonParams:
     standoff_m: float = 0.8e-3
     clearance_m: float = 1.0e-3
     withdraw_yaw_rad: float = 0.0
+    tunnel_roll_rad: float = 0.0
     blunt_push_m: float = 0.0
+    tremor_m: float = 0.0
+    tremor_rad: float = 0.0
+    tremor_everywhere: bool = False
 
     def __post_init__(self):
         if self.sector is not None:
@@ -141,9 +161,11 @@ BAD_INCISIONS: dict[str, dict] = {
     # A 20 deg turn in the blade's plane on the way out: the edges widen the external opening by ~0.7 mm, past
     # the rules' 0.3 mm plus the voxel allowance (12 deg widens it by ~0.4 mm: within the allowance).
     "tilted_withdrawal": dict(withdraw_yaw_rad=math.radians(20.0)),
-    # The flat face, laid parallel to the cornea 2.8 mm inside r_l, pressed 0.2 mm into it along its normal:
-    # tissue torn, nothing cut.
-    "blunt_push": dict(blunt_push_m=0.2e-3, entry_offset_m=2.8e-3),
+    # The flat face, laid parallel to the cornea 2.8 mm inside r_l, pressed 0.4 mm into it along its normal (past
+    # the cornea's elastic limit, 0.26 mm): tissue torn over most of the face, nothing cut.
+    "blunt_push": dict(blunt_push_m=0.4e-3, entry_offset_m=2.8e-3),
+    # A 15 deg twist about the blade's axis deep in the tunnel: its sides press 0.36 mm into the roof and floor.
+    "twisted_in_tunnel": dict(tunnel_roll_rad=math.radians(15.0)),
 }
 
 
@@ -346,6 +368,12 @@ def _plan(geo: EyeGeometry, blade: BladeGeometry, phi: torch.Tensor, params: Sur
     )
 
 
+def _rot_x(angle: torch.Tensor) -> torch.Tensor:
+    c, s = torch.cos(angle), torch.sin(angle)
+    z, o = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([torch.stack([o, z, z], -1), torch.stack([z, c, -s], -1), torch.stack([z, s, c], -1)], -2)
+
+
 def _rot_z(angle: torch.Tensor) -> torch.Tensor:
     c, s = torch.cos(angle), torch.sin(angle)
     z, o = torch.zeros_like(c), torch.ones_like(c)
@@ -412,6 +440,7 @@ class ReferenceSurgeon:
         self.plan = plan_incision(geo, self.blade, phi, p, u.technique_rules)
         self.phase = torch.full((self.num_envs,), APPROACH, dtype=torch.int64)
         self._fresh, self._elapsed = True, u.elapsed_steps.detach().to("cpu", copy=True)  # (ManiSkill counts in place)
+        self._tremor_rng = np.random.default_rng([p.seed, 0 if seed is None else int(seed), 1])
         return self.plan
 
     def _restarted(self, elapsed: torch.Tensor) -> torch.Tensor:
@@ -462,18 +491,19 @@ class ReferenceSurgeon:
 
         # Phase transitions, in order, so one call can pass several when their goals are already met.
         ph = self.phase
-        arrived_high = (torch.linalg.norm(p - plan.high, dim=-1) < 2e-6) & (rot_err(plan.rot_high) < math.radians(0.1))
-        ph = torch.where((ph == APPROACH) & arrived_high, DESCEND, ph)
-        # On the line and turned before touching down: once in tissue the blade must not turn (see above).
-        arrived_pre = (torch.linalg.norm(p - plan.pre_entry, dim=-1) < 1e-6) & (rot_err(plan.rot) < 1e-4)
-        ph = torch.where((ph == DESCEND) & arrived_pre, INSERT, ph)
+        tol, tol_rad = ARRIVAL_TOLERANCE_M, ARRIVAL_TOLERANCE_RAD
+        near = lambda goal: torch.linalg.norm(p - goal, dim=-1) < tol  # noqa: E731
+        ph = torch.where((ph == APPROACH) & near(plan.high) & (rot_err(plan.rot_high) < tol_rad), DESCEND, ph)
+        # Near the line and turned before touching down (the insertion corrects what is left before the edge meets
+        # the eye, a standoff away).
+        ph = torch.where((ph == DESCEND) & near(plan.pre_entry) & (rot_err(plan.rot) < tol_rad), INSERT, ph)
         deepest = s_cur >= plan.s_goal - 1e-6
         pressing = prm.blunt_push_m > 0
         ph = torch.where((ph == INSERT) & deepest, PRESS if pressing else WITHDRAW, ph)
         press_point = plan.entry + plan.s_goal[:, None] * plan.axis - prm.blunt_push_m * plan.rot[:, :, 2]
-        ph = torch.where((ph == PRESS) & (torch.linalg.norm(p - press_point, dim=-1) < 1e-6), RELEASE, ph)
-        ph = torch.where((ph == RELEASE) & (torch.linalg.norm(p - plan.pre_entry, dim=-1) < 1e-6), HOLD, ph)
-        out = s_cur <= -prm.standoff_m + 1e-6
+        ph = torch.where((ph == PRESS) & near(press_point), RELEASE, ph)
+        ph = torch.where((ph == RELEASE) & near(plan.pre_entry), HOLD, ph)
+        out = s_cur <= -prm.standoff_m + tol
         ph = torch.where((ph == WITHDRAW) & out, HOLD, ph)
         self.phase = ph
 
@@ -492,7 +522,7 @@ class ReferenceSurgeon:
         target_r[sel] = plan.rot[sel]
         sel = ph == WITHDRAW
         target_r[sel] = self._withdraw_rotation(s_cur)[sel]
-        if prm.withdraw_yaw_rad != 0.0:
+        if prm.withdraw_yaw_rad != 0.0 or prm.tunnel_roll_rad != 0.0:
             # Back out slowly while turning, so the turn, not the withdrawal, leads the edge (it then cuts).
             turning = rot_err(target_r) > math.radians(0.1)
             s_back = torch.where(turning, torch.maximum(s_cur - 0.02e-3, s_back), s_back)
@@ -510,14 +540,29 @@ class ReferenceSurgeon:
         norm = torch.linalg.norm(a_r, dim=-1, keepdim=True)
         a_r = a_r * torch.clamp(prm.speed / torch.clamp(norm, min=1e-12), max=1.0)
         action = torch.cat([a_t, a_r], -1)
+        if prm.tremor_m > 0 or prm.tremor_rad > 0:
+            action += self._tremor(u)
         action[ph == HOLD] = 0.0
         return action.to(device=u.device, dtype=torch.float32)
+
+    def _tremor(self, u) -> torch.Tensor:
+        """(B, 6) normalised action that displaces the tool from where the plan puts it by a fresh draw of the hand's
+        tremor (the closed loop takes the last draw back out), zero where the surgeon does not tremble now."""
+        prm, B = self.params, self.num_envs
+        noise = self._tremor_rng.normal(0.0, 1.0, (B, 6)) * np.repeat(
+            [prm.tremor_m / self.max_step_m, prm.tremor_rad / self.max_turn_rad], 3)
+        noise = torch.as_tensor(noise, dtype=torch.float64)
+        if not prm.tremor_everywhere:
+            noise[~(u.edge_to_eye_distance().detach().reshape(B, -1).amin(1) < 0).cpu()] = 0.0
+        return noise
 
     def _withdraw_rotation(self, s_cur: torch.Tensor) -> torch.Tensor:
         """The incision rotation; for the tilted-withdrawal defect, turned in the blade's plane (about its face
         normal, through the tip) once the sharp edges are back at the external opening: only there does the
         turn sweep an edge sideways through intact tissue (deeper, the edges are in the chamber)."""
         plan, prm = self.plan, self.params
+        if prm.tunnel_roll_rad != 0.0:  # twisted deep in the tunnel, about the blade's own axis
+            return plan.rot @ _rot_x(torch.full_like(s_cur, prm.tunnel_roll_rad))
         if prm.withdraw_yaw_rad == 0.0:
             return plan.rot
         turned = s_cur <= self.blade.front_length_m + 0.2e-3

@@ -3,7 +3,7 @@
 On the CPU the batched step of :meth:`~mani_skill_cataract.tissue.model.TissueModel.step` is bound by its count of
 array calls (about eighty, each 1.5-5 us inside an env step), not by its arithmetic. This is the same step, point by
 point, in one call: the same sweep in the same substeps, the same cut and face-first tests, the same lookups, the
-same blunt contact, stress and tearing (the docstring of :mod:`~mani_skill_cataract.tissue.model` says what they
+same blunt contact, indentation probes, stress and tearing (the docstring of :mod:`~mani_skill_cataract.tissue.model` says what they
 are). The batched step stays the one for CUDA, where thousands of environments fill the device; tests drive both
 through the same cuts and tears.
 
@@ -74,15 +74,17 @@ def _find(keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0
 
 
 @numba.njit(cache=True, nogil=True)
-def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt_volume, edge_reach, box_lo, box_hi,
+def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt_area, edge_reach, box_lo, box_hi,
          origin, shape, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, run_label, search_steps, last_run,
-         bits_per_env, bit_masks, removed, cut_count, torn_count, step_cut, step_torn, stress, tear_threshold,
-         clear_step):
+         bits_per_env, bit_masks, removed, cut_count, torn_count, step_cut, step_torn, stress, indentation,
+         elastic_limit, probe_count, probe_offsets, probe_step, clear_step):
     """One control step of ``B`` environments, in place on the state arrays.
 
     Poses are (B, 7) float64 C-contiguous p + wxyz q of the blade tip; ``edge`` (K, 3), ``corners`` (3, 3) and ``blunt`` (M, 3) tool-frame
-    samples; ``removed`` the flat bit words of all envs; counts and ``stress`` (B, labels). ``clear_step``: zero the
-    step counts and stress first (the last step wrote them; a step nowhere near writes none).
+    samples; ``removed`` the flat bit words of all envs; counts, ``stress`` and ``indentation`` (B,
+    labels); ``probe_offsets`` (P, 3) the tool-frame indentation probes, nearest first, four to a distance, of which
+    a tissue's first ``4 * probe_count[label]`` count. ``clear_step``: zero the step counts, stress and indentation
+    first (the last step wrote them; a step nowhere near writes none).
 
     Returns (-1, empty) when the blade is nowhere near the grid (nothing is written but that clearing), else (0, bits)
     with the bits
@@ -94,6 +96,7 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
         step_cut[:] = 0
         step_torn[:] = 0
         stress[:] = 0.0
+        indentation[:] = 0.0
     # Nowhere near: no edge point moves farther than the tip's shift plus the turn times the edge's reach, so the
     # step is a no-op unless the edges' triangle (tip, shoulders) at either pose comes that near the box.
     half_turn, env_reach = np.empty(n_env), np.empty(n_env)
@@ -137,6 +140,9 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
     base = np.empty(3)
     q0, q1, q = np.empty(4), np.empty(4), np.empty(4)
     blunt_bit, blunt_label = np.empty(n_blunt, np.int64), np.empty(n_blunt, np.int64)
+    blunt_pts = np.empty((n_blunt, 3))
+    n_probe = probe_offsets.shape[0]
+    probe_keys, probe_ids, probe_runs = np.empty(n_probe, np.int64), np.empty(n_probe, np.int64), np.empty(n_probe, np.int64)
     # An env's keys to look up: its sweep's cutting points, then its blunt samples.
     lookup = np.empty(substeps * n_edge + n_blunt, np.int64)
     ids, runs = np.empty_like(lookup), np.empty_like(lookup)
@@ -200,6 +206,7 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
             x = pose_after[b, 0] + (r[0, 0] * blunt[m, 0] + r[0, 1] * blunt[m, 1] + r[0, 2] * blunt[m, 2])
             y = pose_after[b, 1] + (r[1, 0] * blunt[m, 0] + r[1, 1] * blunt[m, 1] + r[1, 2] * blunt[m, 2])
             z = pose_after[b, 2] + (r[2, 0] * blunt[m, 0] + r[2, 1] * blunt[m, 1] + r[2, 2] * blunt[m, 2])
+            blunt_pts[m, 0], blunt_pts[m, 1], blunt_pts[m, 2] = x, y, z
             lookup[n_lookup] = _key(x, y, z, origin, h, shape)
             n_lookup += 1
         _find(lookup, n_lookup, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps, last_run,
@@ -214,7 +221,7 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
                 step_cut[b, run_label[runs[c]]] += 1
                 cut_bits[n_cut] = bit
                 n_cut += 1
-        # Blunt contact: samples in intact tissue (after the cuts).
+        # Blunt contact: samples in intact tissue (after the cuts) indent it by their distance to free space.
         n_contact = 0
         for m in range(n_blunt):
             if ids[n_sweep + m] < 0:
@@ -223,13 +230,34 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
             if (removed[bit >> 5] & bit_masks[bit & 31]) != 0:
                 continue
             label = run_label[runs[n_sweep + m]]
-            stress[b, label] += blunt_volume[m]
-            blunt_bit[n_contact], blunt_label[n_contact] = bit, label
-            n_contact += 1
-        for c in range(n_contact):  # tears: the pressing samples of a tissue stressed past its threshold
+            n = 4 * probe_count[label]
+            for p in range(n):
+                o = probe_offsets[p]
+                probe_keys[p] = _key(
+                    blunt_pts[m, 0] + (r[0, 0] * o[0] + r[0, 1] * o[1] + r[0, 2] * o[2]),
+                    blunt_pts[m, 1] + (r[1, 0] * o[0] + r[1, 1] * o[1] + r[1, 2] * o[2]),
+                    blunt_pts[m, 2] + (r[2, 0] * o[0] + r[2, 1] * o[1] + r[2, 2] * o[2]), origin, h, shape)
+            _find(probe_keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps, last_run,
+                  probe_ids, probe_runs)
+            depth = math.inf
+            for p in range(n):
+                free = probe_ids[p] < 0
+                if not free:
+                    pb = env_bit0 + probe_ids[p]
+                    free = (removed[pb >> 5] & bit_masks[pb & 31]) != 0
+                if free:
+                    depth = (p // 4 + 1.0) * probe_step - probe_step / 2 + h / 2
+                    break
+            load = min(depth, elastic_limit[label])
+            stress[b, label] += blunt_area[m] * load
+            indentation[b, label] = max(indentation[b, label], load)
+            if depth > elastic_limit[label]:  # past the elastic limit: tears
+                blunt_bit[n_contact], blunt_label[n_contact] = bit, label
+                n_contact += 1
+        for c in range(n_contact):  # tears, once every sample has probed this step's tissue
             bit, label = blunt_bit[c], blunt_label[c]
             word, mask = bit >> 5, bit_masks[bit & 31]
-            if stress[b, label] > tear_threshold[label] and (removed[word] & mask) == 0:
+            if (removed[word] & mask) == 0:
                 removed[word] |= mask
                 step_torn[b, label] += 1
                 torn_bits[n_torn] = bit

@@ -1,4 +1,5 @@
-"""The cut model: the keratome's sharp edge cuts voxels, its blunt parts press on them and, past a threshold, tear.
+"""The cut model: the keratome's sharp edge cuts voxels; its blunt parts deform tissue elastically, and tear it
+only past the tissue's elastic limit.
 
 Per environment the state is one bit per stored voxel (removed or not) plus cumulative counts. Each control step,
 :meth:`TissueModel.step` takes the blade-tip poses before and after the step and:
@@ -9,10 +10,20 @@ Per environment the state is one bit per stored voxel (removed or not) plus cumu
    plane) rather than being pressed face first (motion more normal to the blade's face than along it);
 2. **presses**: at the new pose, the blunt parts (the blade's mid-plane behind the edges, the shaft) are sampled;
    samples inside intact tissue are blunt contact. A clean incision leaves none, since the body of the blade
-   follows its edges through the slit they cut. The **stress** of a tissue is the volume of blade (m^3) pressing
-   into it: each sample stands for its share of the blade's volume;
-3. **tears**: where a tissue's stress exceeds its threshold (:data:`TEAR_THRESHOLD_M3`), the voxels under the
-   pressing samples are removed and counted as torn.
+   follows its edges through the slit they cut. A sample in contact **indents** the tissue by its distance to the
+   nearest free space (a removed voxel, or no stored tissue), probed across the blade: along its face normal and
+   across its width (:data:`PROBE_STEP_M`), measured to the free voxel's middle (so a voxel's own thickness is not
+   counted as indentation). The blade's thickness is not sampled: wedging its own slit open is no damage. The
+   **stress** of a tissue is the volume it is displaced by (m^3): each sample's share of the blade's plan area
+   times its indentation;
+3. **tears**: while a sample's indentation stays within its tissue's elastic limit (:data:`ELASTIC_LIMIT_M`) the
+   tissue only deforms; past it the voxel under the sample is removed and counted as torn. Each sample stands for
+   ``blunt_spacing_m**2`` of blade, so the torn area is the torn count times that (:attr:`TissueModel.torn_area_m2`),
+   the same at any voxel size.
+
+The load is not carried from step to step: corneal stress relaxes with a time constant of about 10 ms (Kling
+2014, PLoS One e104904), a fifth of a control step, so it is what the blade's pose presses now, and it is gone
+when the blade moves away.
 
 Removed voxels no longer resist the blade. The state is batched torch on the env's device. On the CPU the step
 is compiled (:mod:`~mani_skill_cataract.tissue.kernel`), since array calls' per-call cost would dominate; on CUDA it
@@ -36,23 +47,47 @@ NUM_LABELS = len(Tissue)
 LABEL_BITS = (NUM_LABELS - 1).bit_length()
 BLUNT_SPACING_M = 0.1e-3  # blunt parts are sampled this finely (or at the voxel size, if coarser)
 EDGE_CLEARANCE_M = 0.03e-3  # blunt samples keep this far (or a voxel) from the sharp edges
+PROBE_STEP_M = 0.025e-3  # indentation is probed this finely (or at half a voxel, if finer)
+# Tool-frame directions an indentation is probed in: the face normal both ways, then across the width both ways.
+PROBE_DIRECTIONS = ((0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))
 
-# Volume of blade (m^3) that may press into a tissue before it tears: soft, thin or delicate tissue tears
-# first. About 0.02 mm^3 is the blade's 0.12 mm thickness pressed flat over 0.17 mm^2 of corneal stroma.
-TEAR_THRESHOLD_M3 = {
-    Tissue.CORNEA_EPITHELIUM: 0.005e-9,
-    Tissue.CORNEA_BOWMAN: 0.01e-9,
-    Tissue.CORNEA_STROMA: 0.02e-9,
-    Tissue.CORNEA_ENDOTHELIUM: 0.005e-9,
-    Tissue.LIMBUS: 0.03e-9,
-    Tissue.SCLERA: 0.04e-9,
-    Tissue.VEIN: 0.002e-9,
-    Tissue.ARTERY: 0.002e-9,
-    Tissue.IRIS: 0.005e-9,
-    Tissue.LENS_CAPSULE: 0.003e-9,
-    Tissue.LENS: 0.01e-9,
-    Tissue.OPTIC_NERVE: 0.04e-9,
+# Elastic limit of blunt indentation (m): the depth at which the layer the indentation strains reaches its rupture
+# strain, 29-33 % (finite-element fit of blunt-probe failure tests, PMID 27863285). The eye's coats (cornea, limbus,
+# sclera) share an indentation with the globe, which yields as a whole (1.64 N/mm, indented through the cornea:
+# Karimi 2019): in series with the layer's own stiffness E * A / thickness, over the blade's face in a 2 mm tunnel,
+# the layer takes the share k_globe / (k_globe + k_layer) of it. Free structures (vessels, iris, lens capsule) take
+# all of it. A blade pressed to the cornea's limit loads the globe with ~0.15 N, less than entering the anterior
+# chamber takes (0.22 N, Singh 2014) and far below a blunt puncture (30 N, 39 MPa).
+RUPTURE_STRAIN = 0.30
+GLOBE_STIFFNESS_N_PER_M = 1.64e3
+CONTACT_AREA_M2 = 2.75e-3 * 2.0e-3
+# (thickness m, modulus Pa or None for a free structure)
+TISSUE_LAYERS = {
+    # The corneal layers deform together, over the cornea's central thickness (0.52-0.55 mm), with the posterior
+    # stroma's indentation modulus (90 +- 46 kPa, AFM; the anterior's is 281 kPa): limit 0.26 mm.
+    Tissue.CORNEA_EPITHELIUM: (0.55e-3, 90e3),
+    Tissue.CORNEA_BOWMAN: (0.55e-3, 90e3),
+    Tissue.CORNEA_STROMA: (0.55e-3, 90e3),
+    Tissue.CORNEA_ENDOTHELIUM: (0.55e-3, 90e3),
+    # The sclera at the limbus, 0.53 mm, radially 100x softer than its 2.9 MPa in tension: limit 0.19 mm.
+    Tissue.LIMBUS: (0.53e-3, 29e3),
+    Tissue.SCLERA: (0.53e-3, 29e3),
+    Tissue.OPTIC_NERVE: (0.53e-3, 29e3),  # its sheath is the sclera's
+    Tissue.VEIN: (0.1e-3, None),  # episcleral vessels, about 0.1 mm across: 0.03 mm
+    Tissue.ARTERY: (0.1e-3, None),
+    Tissue.IRIS: (0.4e-3, None),  # 0.12 mm
+    # The anterior lens capsule is 11-15 um thick (4.5 um), and the lens is reached only through it.
+    Tissue.LENS_CAPSULE: (0.015e-3, None),
+    Tissue.LENS: (0.015e-3, None),
 }
+
+
+def _elastic_limit_m(thickness_m: float, modulus_pa: float | None) -> float:
+    share = 1.0 if modulus_pa is None else GLOBE_STIFFNESS_N_PER_M / (GLOBE_STIFFNESS_N_PER_M + modulus_pa * CONTACT_AREA_M2 / thickness_m)
+    return RUPTURE_STRAIN * thickness_m / share
+
+
+ELASTIC_LIMIT_M = {label: _elastic_limit_m(*layer) for label, layer in TISSUE_LAYERS.items()}
 
 
 def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.Tensor]:
@@ -60,8 +95,8 @@ def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.
 
     ``edge`` (K, 3) points along both sharp edges at most half a voxel apart, with ``edge_normal`` (K, 3) their
     outward in-plane normals; ``corners`` (3, 3) the tip and the two shoulders, whose triangle holds the edges;
-    ``blunt`` (M, 3) mid-plane samples of the blunt parts with ``blunt_volume`` (M,)
-    the blade volume (m^3) each stands for.
+    ``blunt`` (M, 3) mid-plane samples of the blunt parts with ``blunt_area`` (M,) the blade's plan area (m^2) each
+    stands for.
     """
     h = voxel_size_m
     edges = blade.sharp_edges  # (2, [tip, shoulder], 3)
@@ -89,17 +124,34 @@ def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.
     keep = (np.abs(gy) <= blade.half_width_m) & (edge_dist >= clear)
     gx, gy = gx[keep], gy[keep]
     plate = np.stack([gx, gy, np.zeros_like(gx)], 1)
-    plate_vol = s * s * 2 * np.asarray(blade.blade_half_thickness_at(gx, gy))
+    plate_area = np.full(len(gx), s * s)
     cap = blade.shaft_capsule
     n_shaft = int(math.ceil(np.linalg.norm(cap.p1 - cap.p0) / s))
     ts = (np.arange(n_shaft) + 0.5) / n_shaft
     shaft = cap.p0 + ts[:, None] * (cap.p1 - cap.p0)
-    shaft_vol = np.full(n_shaft, math.pi * cap.radius_m**2 * np.linalg.norm(cap.p1 - cap.p0) / n_shaft)
+    shaft_area = np.full(n_shaft, 2 * cap.radius_m * np.linalg.norm(cap.p1 - cap.p0) / n_shaft)
     as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
     return dict(
         edge=as_t(edge), edge_normal=as_t(edge_normal), corners=as_t(np.stack([edges[0, 0], edges[0, 1], edges[1, 1]])),
-        blunt=as_t(np.concatenate([plate, shaft])), blunt_volume=as_t(np.concatenate([plate_vol, shaft_vol])),
+        blunt=as_t(np.concatenate([plate, shaft])), blunt_area=as_t(np.concatenate([plate_area, shaft_area])),
     )
+
+
+def check_elastic_limits(limits: dict | None) -> dict:
+    """Per-tissue elastic limits (m) keyed by :class:`Tissue` from labels or names; a bad key or value raises
+    ``ValueError`` naming it and what is accepted."""
+    out = {}
+    for key, value in (limits or {}).items():
+        try:
+            label = Tissue[key] if isinstance(key, str) else Tissue(key)
+        except (KeyError, ValueError):
+            raise ValueError(f"elastic_limit_m key {key!r} is not a tissue; accepted: {[t.name for t in TISSUE_LAYERS]}") from None
+        if label not in TISSUE_LAYERS:
+            raise ValueError(f"elastic_limit_m key {key!r} is not a stored tissue; accepted: {[t.name for t in TISSUE_LAYERS]}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"elastic_limit_m[{label.name}]={value!r} is not accepted; give an indentation depth in metres >= 0")
+        out[label] = float(value)
+    return out
 
 
 def slerp(ops, q, dot, theta, weights, flip):
@@ -118,31 +170,45 @@ def slerp(ops, q, dot, theta, weights, flip):
 class TissueModel:
     """Cut state of ``num_envs`` environments sharing one voxel grid.
 
-    The state is torch tensors on ``device`` (``removed``, the counts, ``stress_m3``); :meth:`step` runs on
+    The state is torch tensors on ``device`` (``removed``, the counts; this step's ``stress_m3`` and
+    ``indentation_m``, the deepest indentation per tissue); :meth:`step` runs on
     ``backend`` (:data:`~mani_skill_cataract.arrays.BACKENDS`): by default compiled on the CPU (``"numba"``),
     batched torch elsewhere; ``"numpy"`` is the batched step on NumPy views on the CPU. All give the same cuts up to
     rounding (see :mod:`~mani_skill_cataract.tissue.kernel`).
     """
 
     def __init__(self, grid: VoxelGrid, blade: BladeGeometry, num_envs: int, device: torch.device | str = "cpu",
-                 tear_threshold_m3: dict | None = None, backend: str | None = None):
+                 elastic_limit_m: dict | None = None, backend: str | None = None):
         self.grid = grid.to(device)
         self.num_envs = num_envs
         self.device = torch.device(device)
         self.backend = resolve_backend(self.device, backend)
         self.ops = ops_for(self.backend)
         self.samples = {k: v.to(self.device) for k, v in blade_samples(blade, grid.voxel_size_m).items()}
-        thresholds = dict(TEAR_THRESHOLD_M3)
-        thresholds.update(tear_threshold_m3 or {})
-        self.tear_threshold_m3 = torch.full((NUM_LABELS,), math.inf, dtype=torch.float64, device=self.device)
-        for label, value in thresholds.items():
-            self.tear_threshold_m3[int(label)] = float(value)
+        h = grid.voxel_size_m
+        self.blunt_spacing_m = max(h, BLUNT_SPACING_M)  # each blunt sample stands for this squared of blade
+        limits = dict(ELASTIC_LIMIT_M)
+        limits.update(check_elastic_limits(elastic_limit_m))
+        self.elastic_limit_m = torch.zeros(NUM_LABELS, dtype=torch.float64, device=self.device)
+        for label, value in limits.items():
+            self.elastic_limit_m[int(label)] = float(value)
+        # Probes at j * step (j = 1, 2, ...), each direction in turn; a free voxel found at distance d is ~d - step/2
+        # + h/2 away (to its middle): a tissue's probes go as far as that stays within its limit.
+        self.probe_step_m = min(h / 2, PROBE_STEP_M)
+        step = self.probe_step_m
+        count = torch.floor((self.elastic_limit_m + step / 2 - h / 2) / step)
+        self.probe_count = torch.clip(count, min=0).to(torch.int64)
+        dist = torch.arange(1, max(1, int(self.probe_count.max())) + 1, dtype=torch.float64, device=self.device) * step
+        dirs = torch.tensor(PROBE_DIRECTIONS, dtype=torch.float64, device=self.device)
+        self.probe_offsets = (dist[:, None, None] * dirs).reshape(-1, 3)  # (J * 4, 3), nearest first
+        self.probe_index = torch.arange(len(dist), device=self.device).repeat_interleave(len(dirs))  # j - 1 of each
         self.removed = torch.zeros(num_envs, grid.state_words, dtype=torch.int32, device=self.device)
         self.cut_count = torch.zeros(num_envs, NUM_LABELS, dtype=torch.int64, device=self.device)
         self.torn_count = torch.zeros_like(self.cut_count)
         self.step_cut = torch.zeros_like(self.cut_count)
         self.step_torn = torch.zeros_like(self.cut_count)
         self.stress_m3 = torch.zeros(num_envs, NUM_LABELS, dtype=torch.float64, device=self.device)
+        self.indentation_m = torch.zeros_like(self.stress_m3)
         self._edge_reach = float(self.samples["edge"].norm(dim=-1).max())
         normal = self.samples["edge_normal"]
         assert not normal[:, 2].any(), "edge normals lie in the blade's plane"  # the step drops their z term
@@ -174,9 +240,12 @@ class TissueModel:
             flip=torch.tensor([[1.0], [-1.0]], dtype=torch.float64, device=dev),
             bit_masks=torch.tensor(masks, dtype=torch.int32, device=dev),
             blunt_bit0=env * self._bits_per_env, blunt_slot0=env * NUM_LABELS,
-            blunt_volume=self.samples["blunt_volume"].repeat(self.num_envs), tear_threshold=self.tear_threshold_m3,
+            blunt_area=self.samples["blunt_area"], elastic_limit=self.elastic_limit_m,
+            probe_count=self.probe_count.to(torch.float64), probe_t=self.probe_offsets.T.contiguous(),
+            probe_j=self.probe_index.to(torch.float64),
             removed=self.removed.view(-1), cut_count=self.cut_count, torn_count=self.torn_count,
             step_cut=self.step_cut, step_torn=self.step_torn, stress=self.stress_m3.view(-1),
+            indentation=self.indentation_m.view(-1),
             no_bits=torch.zeros(0, dtype=torch.int64, device=dev),
         )
         self._a = {k: self.ops.view(v) for k, v in tensors.items()}
@@ -186,12 +255,13 @@ class TissueModel:
             g, s = self.grid.arrays(NumpyOps), {k: v.numpy() for k, v in self.samples.items()}
             a = self._a
             self._kernel_args = (
-                self.grid.voxel_size_m, s["edge"], a["lead_x"], a["lead_y"], s["corners"], s["blunt"], s["blunt_volume"],
+                self.grid.voxel_size_m, s["edge"], a["lead_x"], a["lead_y"], s["corners"], s["blunt"], s["blunt_area"],
                 self._edge_reach, a["box_lo"], a["box_hi"], g["origin_m"], np.array(self.grid.shape, dtype=np.int64),
                 g["col_run"], g["col_k_lo"], g["col_k_hi"], g["run_key"], g["run_length"], g["run_id0"], g["run_label"],
                 np.array(self.grid._steps, dtype=np.int64), self.grid._last_run, self._bits_per_env, a["bit_masks"],
                 a["removed"], a["cut_count"], a["torn_count"], a["step_cut"], a["step_torn"], self.stress_m3.numpy(),
-                a["tear_threshold"],
+                self.indentation_m.numpy(), a["elastic_limit"], self.probe_count.numpy(), self.probe_offsets.numpy(),
+                self.probe_step_m,
             )
 
     def __getstate__(self) -> dict:
@@ -210,8 +280,15 @@ class TissueModel:
     # ------------------------------------------------------------------------------------------- state
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
         idx = slice(None) if env_idx is None else env_idx
-        for t in (self.removed, self.cut_count, self.torn_count, self.step_cut, self.step_torn, self.stress_m3):
+        for t in (self.removed, self.cut_count, self.torn_count, self.step_cut, self.step_torn, self.stress_m3,
+                  self.indentation_m):
             t[idx] = 0  # in place: the step's arrays are views of these
+
+    @property
+    def torn_area_m2(self) -> torch.Tensor:
+        """(num_envs,) blade area (m^2) that has torn tissue: each torn voxel is one blunt sample's share of the
+        blade, so this reads the same at any voxel size."""
+        return self.torn_count.sum(1).to(torch.float64) * self.blunt_spacing_m**2
 
     def is_removed(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         words = self.removed[env, ids >> 5]
@@ -257,7 +334,7 @@ class TissueModel:
         pose = ops.astype(ops.cat([ops.view(pose_before)[:, None], ops.view(pose_after)[:, None]], 1), ops.float64)
         p, q = pose[..., :3], pose[..., 3:]  # (B, 2, 3), (B, 2, 4)
         if self._step_written:  # the last step's counts and stress (the fast path writes none)
-            for name in ("step_cut", "step_torn", "stress"):
+            for name in ("step_cut", "step_torn", "stress", "indentation"):
                 a[name][...] = 0
             self._step_written = False
         self._step_removed = []
@@ -320,15 +397,28 @@ class TissueModel:
         bit = sel // ((s1 - 1) * k) * self._bits_per_env + ids[:n_sel]
         self._remove(((bit << LABEL_BITS) | label[:n_sel])[hit], a["step_cut"])
 
-        # Blunt contact: samples in intact tissue.
-        bid, bslot = ids[n_sel:], a["blunt_slot0"] + label[n_sel:]
+        # Blunt contact: samples in intact tissue (after the cuts) indent it; past its elastic limit they tear it.
+        bid = ids[n_sel:]
         bbit = a["blunt_bit0"] + ops.clip(bid, lo=0)
-        contact = (bid >= 0) & self._masks(bbit)[2]
-        if bool(contact.any()):
-            ops.index_add(a["stress"], bslot[contact], a["blunt_volume"][contact])
-            threshold = ops.take(a["tear_threshold"], label[n_sel:])
-            over = ops.take(a["stress"], bslot) > threshold
-            self._remove(((bbit << LABEL_BITS) | label[n_sel:])[contact & over], a["step_torn"])
+        contact = ops.flatnonzero((bid >= 0) & self._masks(bbit)[2])
+        if len(contact):
+            m = len(self.samples["blunt"])
+            env, lab = contact // m, ops.take(label[n_sel:], contact)
+            pts = ops.take(blunt.swapaxes(1, 2).reshape(-1, 3), contact)  # (C, 3)
+            probes = pts[:, :, None] + rot[:, -1, 0][env] @ a["probe_t"]  # (C, 3, P)
+            pid, _ = grid.find(grid.keys(probes, axis=-2).reshape(-1))
+            pbit = (env * self._bits_per_env)[:, None] + ops.clip(pid.reshape(probes.shape[0], -1), lo=0)
+            free = (pid.reshape(pbit.shape) < 0) | ~self._masks(pbit.reshape(-1))[2].reshape(pbit.shape)
+            free &= a["probe_j"] < ops.take(a["probe_count"], lab)[:, None]  # within the tissue's probes
+            j = ops.amin(ops.where(free, a["probe_j"], math.inf), 1) + 1.0  # the nearest free probe, or inf
+            step = self.probe_step_m
+            depth = j * step - step / 2 + h / 2
+            limit = ops.take(a["elastic_limit"], lab)
+            slot = env * NUM_LABELS + lab
+            ops.index_add(a["stress"], slot, ops.take(a["blunt_area"], contact % m) * ops.minimum(depth, limit))
+            ops.index_max(a["indentation"], slot, ops.minimum(depth, limit))
+            tear = depth > limit
+            self._remove(((ops.take(bbit, contact) << LABEL_BITS) | lab)[tear], a["step_torn"])
         a["cut_count"] += a["step_cut"]
         a["torn_count"] += a["step_torn"]
 
