@@ -172,7 +172,7 @@ def main() -> None:
         build[mm]["env_s"] = time.perf_counter() - t0
         u = envs[mm].unwrapped
         if args.backend != u.tissue.backend:  # the same model with another step (its state is still clear)
-            u.tissue = TissueModel(u.tissue.grid, u.agent.blade, u.num_envs, u.device, u.tear_threshold_m3, backend=args.backend)
+            u.tissue = TissueModel(u.tissue.grid, u.agent.blade, u.num_envs, u.device, u.elastic_limit_m, backend=args.backend)
         model = u.tissue
         build[mm]["state"] = model.removed.numel() * model.removed.element_size()
         timers[mm] = Timed(model)

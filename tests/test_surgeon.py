@@ -216,3 +216,14 @@ def test_the_surgeon_follows_its_plan_through_noise_in_every_phase(env_for):
     env = env_for("high_poly", target_sector=4)
     params = SurgeonParams(seed=1, tremor_m=10e-6, tremor_rad=math.radians(0.1), tremor_everywhere=True)
     _assert_good(env, run_episode(env, 1, params))
+
+
+@pytest.mark.parametrize("voxel_mm", [0.1, 0.05, 0.02])
+def test_the_same_hand_gives_the_same_outcome_at_every_voxel_size(env_for, voxel_mm):
+    """One trembling hand (the same seeded tremor) and one blunt push, on tissue of three resolutions."""
+    env = env_for("high_poly", target_sector=1, voxel_size_m=voxel_mm * 1e-3)
+    steady = SurgeonParams(seed=1, tremor_m=40e-6, tremor_rad=math.radians(0.4))
+    info = run_episode(env, 1, steady)["info"]
+    assert bool(info["success"]) and float(info["tissue_torn_area_mm2"]) < 0.25
+    push = run_episode(env, 0, SurgeonParams(seed=0, **BAD_INCISIONS["blunt_push"]))["info"]
+    assert bool(push["fail"]) and float(push["tissue_torn_area_mm2"]) > 0.5 and int(push["tissue_cut"].sum()) == 0

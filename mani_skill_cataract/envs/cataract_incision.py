@@ -26,8 +26,8 @@ Tissue (see :mod:`mani_skill_cataract.tissue`): each step the blade's sharp edge
 its blunt parts press on intact tissue, which deforms elastically and tears only past its elastic limit. ``info`` holds, per tissue label (columns
 indexed by :class:`~mani_skill_cataract.anatomy.Tissue`), ``tissue_cut`` and ``tissue_torn`` (voxels, cumulative),
 ``tissue_cut_step`` and ``tissue_torn_step`` (this step), ``tissue_stress_m3`` (tissue volume the blunt parts
-displace now) and ``tissue_indentation_mm`` (their deepest indentation now), and ``tissue_torn_area_mm2`` (blade
-area that has torn tissue, all tissues). The cut state is part of the env state (``get_state_dict()["tissue"]``).
+displace now) and ``tissue_indentation_mm`` (their deepest indentation now), and ``tissue_torn_area_mm2`` (area of
+tissue torn so far, all tissues). The cut state is part of the env state (``get_state_dict()["tissue"]``).
 
 Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternion of the blade tip) and
 ``edge_to_eye_distance_m`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
@@ -577,7 +577,7 @@ class CataractIncisionEnv(BaseEnv):
         opened = ops.copy(v(self._opened))
         complete = opened if self.stage == "low_poly" else opened & (v(self.edge_to_eye_distance()) > 0)  # high: withdrawn too
         target = ops.copy(v(self._target))
-        torn_area = counts[1].sum(1) * t.blunt_spacing_m**2  # m^2 (TissueModel.torn_area_m2)
+        torn_area = counts[1].sum(1) * t.torn_voxel_area_m2  # m^2 (TissueModel.torn_area_m2)
         fail = wrong | flags[self._terminal_flags].any(0)
         if self.stage == "high_poly":
             fail = fail | self.technique_rules.gross_tear(torn_area)
@@ -775,7 +775,7 @@ class CataractIncisionEnv(BaseEnv):
             external_width_m=w["external_width_m"], internal_width_m=w["internal_width_m"],
             blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_deg=self._blade_angle_deg(),
             tip_in_cornea=in_cornea, perforations=w["internal_perforations"], chamber_depth_m=chamber_depth,
-            torn_area_m2=v(t.torn_count).sum(1) * t.blunt_spacing_m**2,
+            torn_area_m2=v(t.torn_count).sum(1) * t.torn_voxel_area_m2,
         )
         flags = v(self._flags)
         new_flags[...] = now & ~flags

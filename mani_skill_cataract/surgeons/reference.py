@@ -32,7 +32,8 @@ stage when the blade is back out of the eye, during ``withdraw``.
 
 The surgeon is closed-loop: every step it reads the tool's pose and aims at the next point of its plan, so a
 disturbance (a hand's tremor, noise on its actions) is corrected on the next step rather than carried along.
-A phase ends when its goal is reached within :data:`ARRIVAL_TOLERANCE_M` and :data:`ARRIVAL_TOLERANCE_RAD`; the
+A phase ends when its goal is reached within :data:`ARRIVAL_TOLERANCE_M` and :data:`ARRIVAL_TOLERANCE_RAD` (or
+three standard deviations of its own tremor, if larger); the
 straight-line phases correct any drift off their line on every step. ``tremor_m`` / ``tremor_rad`` give it a hand
 tremor of its own: a zero-mean displacement of the tool from its plan, drawn afresh every step (seeded), while the
 edge is in the eye or, with ``tremor_everywhere``, in every phase.
@@ -121,7 +122,7 @@ class SurgeonParams:
     target_phi_rad: float | None = None
     jitter_fraction: float = 0.5
     seed: int = 0
-    tunnel_length_m: float = 1.7e-3
+    tunnel_length_m: float = 2.0e-3
     blade_angle_rad: float | None = None
     entry_offset_m: float = 0.15e-3
     speed: float = 1.0
@@ -491,7 +492,8 @@ class ReferenceSurgeon:
 
         # Phase transitions, in order, so one call can pass several when their goals are already met.
         ph = self.phase
-        tol, tol_rad = ARRIVAL_TOLERANCE_M, ARRIVAL_TOLERANCE_RAD
+        # A hand of its own that trembles more than the tolerance is judged on its own scale (3 sd: ~97 % of draws).
+        tol, tol_rad = max(ARRIVAL_TOLERANCE_M, 3 * prm.tremor_m), max(ARRIVAL_TOLERANCE_RAD, 3 * prm.tremor_rad)
         near = lambda goal: torch.linalg.norm(p - goal, dim=-1) < tol  # noqa: E731
         ph = torch.where((ph == APPROACH) & near(plan.high) & (rot_err(plan.rot_high) < tol_rad), DESCEND, ph)
         # Near the line and turned before touching down (the insertion corrects what is left before the edge meets

@@ -77,13 +77,14 @@ def _find(keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0
 def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt_area, edge_reach, box_lo, box_hi,
          origin, shape, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, run_label, search_steps, last_run,
          bits_per_env, bit_masks, removed, cut_count, torn_count, step_cut, step_torn, stress, indentation,
-         elastic_limit, probe_count, probe_offsets, probe_step, clear_step):
+         elastic_limit, probe_count, probe_offsets, probe_step, tear_offsets, clear_step):
     """One control step of ``B`` environments, in place on the state arrays.
 
     Poses are (B, 7) float64 C-contiguous p + wxyz q of the blade tip; ``edge`` (K, 3), ``corners`` (3, 3) and ``blunt`` (M, 3) tool-frame
     samples; ``removed`` the flat bit words of all envs; counts, ``stress`` and ``indentation`` (B,
     labels); ``probe_offsets`` (P, 3) the tool-frame indentation probes, nearest first, four to a distance, of which
-    a tissue's first ``4 * probe_count[label]`` count. ``clear_step``: zero the step counts, stress and indentation
+    a tissue's first ``4 * probe_count[label]`` count; ``tear_offsets`` (Q, 3) the tool-frame patch a tearing
+    sample tears. ``clear_step``: zero the step counts, stress and indentation
     first (the last step wrote them; a step nowhere near writes none).
 
     Returns (-1, empty) when the blade is nowhere near the grid (nothing is written but that clearing), else (0, bits)
@@ -130,7 +131,8 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
         return -1, np.empty(0, np.int64)
 
     substeps = max(1, int(math.ceil(reach / (h / 2))))  # the most any env takes
-    cut_bits, torn_bits = np.empty(n_env * substeps * n_edge, np.int64), np.empty(n_env * n_blunt, np.int64)
+    n_patch = tear_offsets.shape[0]
+    cut_bits, torn_bits = np.empty(n_env * substeps * n_edge, np.int64), np.empty(n_env * n_blunt * n_patch, np.int64)
     n_cut = n_torn = 0
     prev, cur = np.empty((n_edge, 3)), np.empty((n_edge, 3))
     # Keys of the edge points that cut at the last substep and at this one (-2 where they did not): an edge point
@@ -139,7 +141,8 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
     last_keys, keys = np.empty(n_edge, np.int64), np.empty(n_edge, np.int64)
     base = np.empty(3)
     q0, q1, q = np.empty(4), np.empty(4), np.empty(4)
-    blunt_bit, blunt_label = np.empty(n_blunt, np.int64), np.empty(n_blunt, np.int64)
+    tearing = np.empty(n_blunt, np.int64)
+    patch_keys, patch_ids, patch_runs = np.empty(n_patch, np.int64), np.empty(n_patch, np.int64), np.empty(n_patch, np.int64)
     blunt_pts = np.empty((n_blunt, 3))
     n_probe = probe_offsets.shape[0]
     probe_keys, probe_ids, probe_runs = np.empty(n_probe, np.int64), np.empty(n_probe, np.int64), np.empty(n_probe, np.int64)
@@ -252,16 +255,28 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
             stress[b, label] += blunt_area[m] * load
             indentation[b, label] = max(indentation[b, label], load)
             if depth > elastic_limit[label]:  # past the elastic limit: tears
-                blunt_bit[n_contact], blunt_label[n_contact] = bit, label
+                tearing[n_contact] = m
                 n_contact += 1
-        for c in range(n_contact):  # tears, once every sample has probed this step's tissue
-            bit, label = blunt_bit[c], blunt_label[c]
-            word, mask = bit >> 5, bit_masks[bit & 31]
-            if (removed[word] & mask) == 0:
-                removed[word] |= mask
-                step_torn[b, label] += 1
-                torn_bits[n_torn] = bit
-                n_torn += 1
+        for c in range(n_contact):  # tears, once every sample has probed this step's tissue: each its patch
+            m = tearing[c]
+            for e in range(n_patch):
+                o = tear_offsets[e]
+                patch_keys[e] = _key(
+                    blunt_pts[m, 0] + (r[0, 0] * o[0] + r[0, 1] * o[1] + r[0, 2] * o[2]),
+                    blunt_pts[m, 1] + (r[1, 0] * o[0] + r[1, 1] * o[1] + r[1, 2] * o[2]),
+                    blunt_pts[m, 2] + (r[2, 0] * o[0] + r[2, 1] * o[1] + r[2, 2] * o[2]), origin, h, shape)
+            _find(patch_keys, n_patch, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps,
+                  last_run, patch_ids, patch_runs)
+            for e in range(n_patch):
+                if patch_ids[e] < 0:
+                    continue
+                bit = env_bit0 + patch_ids[e]
+                word, mask = bit >> 5, bit_masks[bit & 31]
+                if (removed[word] & mask) == 0:
+                    removed[word] |= mask
+                    step_torn[b, run_label[patch_runs[e]]] += 1
+                    torn_bits[n_torn] = bit
+                    n_torn += 1
     for b in range(n_env):
         for label in range(cut_count.shape[1]):
             cut_count[b, label] += step_cut[b, label]

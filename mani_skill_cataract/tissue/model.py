@@ -17,9 +17,10 @@ Per environment the state is one bit per stored voxel (removed or not) plus cumu
    **stress** of a tissue is the volume it is displaced by (m^3): each sample's share of the blade's plan area
    times its indentation;
 3. **tears**: while a sample's indentation stays within its tissue's elastic limit (:data:`ELASTIC_LIMIT_M`) the
-   tissue only deforms; past it the voxel under the sample is removed and counted as torn. Each sample stands for
-   ``blunt_spacing_m**2`` of blade, so the torn area is the torn count times that (:attr:`TissueModel.torn_area_m2`),
-   the same at any voxel size.
+   tissue only deforms; past it the sample tears its share of the blade: the voxels of the square patch of the
+   blade's mid-plane it stands for (``blunt_spacing_m`` on a side), removed and counted as torn. Each torn voxel is
+   ``voxel_size**2`` of torn surface, so the torn area (:attr:`TissueModel.torn_area_m2`) reads the same at any
+   voxel size.
 
 The load is not carried from step to step: corneal stress relaxes with a time constant of about 10 ms (Kling
 2014, PLoS One e104904), a fifth of a control step, so it is what the blade's pose presses now, and it is gone
@@ -55,7 +56,7 @@ PROBE_DIRECTIONS = ((0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, -1
 # strain, 29-33 % (finite-element fit of blunt-probe failure tests, PMID 27863285). The eye's coats (cornea, limbus,
 # sclera) share an indentation with the globe, which yields as a whole (1.64 N/mm, indented through the cornea:
 # Karimi 2019): in series with the layer's own stiffness E * A / thickness, over the blade's face in a 2 mm tunnel,
-# the layer takes the share k_globe / (k_globe + k_layer) of it. Free structures (vessels, iris, lens capsule) take
+# the layer takes the share k_globe / (k_globe + k_layer) of it. Free structures (iris, lens capsule) take
 # all of it. A blade pressed to the cornea's limit loads the globe with ~0.15 N, less than entering the anterior
 # chamber takes (0.22 N, Singh 2014) and far below a blunt puncture (30 N, 39 MPa).
 RUPTURE_STRAIN = 0.30
@@ -73,8 +74,10 @@ TISSUE_LAYERS = {
     Tissue.LIMBUS: (0.53e-3, 29e3),
     Tissue.SCLERA: (0.53e-3, 29e3),
     Tissue.OPTIC_NERVE: (0.53e-3, 29e3),  # its sheath is the sclera's
-    Tissue.VEIN: (0.1e-3, None),  # episcleral vessels, about 0.1 mm across: 0.03 mm
-    Tissue.ARTERY: (0.1e-3, None),
+    # The episcleral vessels lie in the sclera's surface and are pressed with it: a blunt face blanches them. (Cut
+    # by the edge, they bleed: wrong tissue.)
+    Tissue.VEIN: (0.53e-3, 29e3),
+    Tissue.ARTERY: (0.53e-3, 29e3),
     Tissue.IRIS: (0.4e-3, None),  # 0.12 mm
     # The anterior lens capsule is 11-15 um thick (4.5 um), and the lens is reached only through it.
     Tissue.LENS_CAPSULE: (0.015e-3, None),
@@ -187,6 +190,12 @@ class TissueModel:
         self.samples = {k: v.to(self.device) for k, v in blade_samples(blade, grid.voxel_size_m).items()}
         h = grid.voxel_size_m
         self.blunt_spacing_m = max(h, BLUNT_SPACING_M)  # each blunt sample stands for this squared of blade
+        self.torn_voxel_area_m2 = h * h  # the torn surface each torn voxel is
+        # The patch a tearing sample tears: its share of the blade's mid-plane, at the voxel size.
+        n = max(1, round(self.blunt_spacing_m / h))
+        u = (torch.arange(n, dtype=torch.float64, device=self.device) - (n - 1) / 2) * h
+        gx, gy = torch.meshgrid(u, u, indexing="ij")
+        self.tear_offsets = torch.stack([gx.reshape(-1), gy.reshape(-1), torch.zeros(n * n, dtype=torch.float64, device=self.device)], 1)
         limits = dict(ELASTIC_LIMIT_M)
         limits.update(check_elastic_limits(elastic_limit_m))
         self.elastic_limit_m = torch.zeros(NUM_LABELS, dtype=torch.float64, device=self.device)
@@ -242,7 +251,7 @@ class TissueModel:
             blunt_bit0=env * self._bits_per_env, blunt_slot0=env * NUM_LABELS,
             blunt_area=self.samples["blunt_area"], elastic_limit=self.elastic_limit_m,
             probe_count=self.probe_count.to(torch.float64), probe_t=self.probe_offsets.T.contiguous(),
-            probe_j=self.probe_index.to(torch.float64),
+            probe_j=self.probe_index.to(torch.float64), tear_t=self.tear_offsets.T.contiguous(),
             removed=self.removed.view(-1), cut_count=self.cut_count, torn_count=self.torn_count,
             step_cut=self.step_cut, step_torn=self.step_torn, stress=self.stress_m3.view(-1),
             indentation=self.indentation_m.view(-1),
@@ -261,7 +270,7 @@ class TissueModel:
                 np.array(self.grid._steps, dtype=np.int64), self.grid._last_run, self._bits_per_env, a["bit_masks"],
                 a["removed"], a["cut_count"], a["torn_count"], a["step_cut"], a["step_torn"], self.stress_m3.numpy(),
                 self.indentation_m.numpy(), a["elastic_limit"], self.probe_count.numpy(), self.probe_offsets.numpy(),
-                self.probe_step_m,
+                self.probe_step_m, self.tear_offsets.numpy(),
             )
 
     def __getstate__(self) -> dict:
@@ -286,9 +295,9 @@ class TissueModel:
 
     @property
     def torn_area_m2(self) -> torch.Tensor:
-        """(num_envs,) blade area (m^2) that has torn tissue: each torn voxel is one blunt sample's share of the
-        blade, so this reads the same at any voxel size."""
-        return self.torn_count.sum(1).to(torch.float64) * self.blunt_spacing_m**2
+        """(num_envs,) area (m^2) of the tissue torn so far: each torn voxel is ``voxel_size**2`` of torn surface (a
+        tear removes the patch of the blade's plane that was overloaded), so this reads the same at any voxel size."""
+        return self.torn_count.sum(1).to(torch.float64) * self.torn_voxel_area_m2
 
     def is_removed(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         words = self.removed[env, ids >> 5]
@@ -417,8 +426,14 @@ class TissueModel:
             slot = env * NUM_LABELS + lab
             ops.index_add(a["stress"], slot, ops.take(a["blunt_area"], contact % m) * ops.minimum(depth, limit))
             ops.index_max(a["indentation"], slot, ops.minimum(depth, limit))
-            tear = depth > limit
-            self._remove(((ops.take(bbit, contact) << LABEL_BITS) | lab)[tear], a["step_torn"])
+            tear = ops.flatnonzero(depth > limit)
+            if len(tear):  # each tearing sample tears its patch of the blade's plane
+                tenv = ops.take(env, tear)
+                patch = ops.take(pts, tear)[:, :, None] + rot[:, -1, 0][tenv] @ a["tear_t"]  # (T, 3, Q)
+                tid, trun = grid.find(grid.keys(patch, axis=-2).reshape(-1))
+                tbit = (tenv * self._bits_per_env)[:, None] + ops.clip(tid.reshape(len(tear), -1), lo=0)
+                tlab = ops.astype(ops.take(a["run_label"], trun), ops.int64).reshape(tbit.shape)
+                self._remove(((tbit << LABEL_BITS) | tlab)[tid.reshape(tbit.shape) >= 0], a["step_torn"])
         a["cut_count"] += a["step_cut"]
         a["torn_count"] += a["step_torn"]
 
