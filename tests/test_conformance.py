@@ -371,6 +371,26 @@ def test_non_finite_action_raises(make_env, bad):
     assert torch.equal(u.agent.robot.get_qpos(), q0)  # rejected before anything moved
 
 
+@pytest.mark.parametrize("mode", CONTROL_MODES)
+def test_an_action_of_the_wrong_shape_raises_naming_the_shapes(make_env, mode):
+    """Checked by the env itself (ManiSkill's own check is an ``assert``, gone under ``python -O``): too long, too
+    short, a batch of two for one env, and the affine matrix as (1, 3, 4) instead of its 12 numbers."""
+    env = make_env(**{**FAST, "control_mode": mode})
+    u = env.unwrapped
+    env.reset(seed=0)
+    q0 = u.agent.robot.get_qpos().clone()
+    d = env.action_space.shape[-1]
+    for shape in ((1, d + 1), (1, d - 1), (2, d), (1, 3, 4)):
+        if shape == (1, 3, 4) and mode != "affine":
+            continue
+        expected = rf"expected \(1, {d}\) or \({d},\)"
+        with pytest.raises(ValueError, match=rf"action of shape \({', '.join(map(str, shape))},?\) .*control_mode='{mode}'.*{expected}"):
+            env.step(np.zeros(shape, dtype=np.float32))
+    assert torch.equal(u.agent.robot.get_qpos(), q0)  # rejected before anything moved
+    env.step(np.zeros((1, d), dtype=np.float32))
+    env.step(np.zeros(d, dtype=np.float32))
+
+
 # --------------------------------------------------------------------------------------------- state round trips
 def test_state_dict_round_trip(make_env):
     env = make_env(**FAST)

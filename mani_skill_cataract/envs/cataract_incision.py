@@ -887,9 +887,22 @@ class CataractIncisionEnv(BaseEnv):
     def step(self, action):
         if action is not None and not isinstance(action, dict):
             values = torch.as_tensor(action)
+            self._check_action_shape(tuple(values.shape))
             if values.is_floating_point() and not torch.isfinite(values).all():
                 raise ValueError(f"action contains NaN or infinite values: {action}")
         return self._holding_tool_state(super().step, action)
+
+    def _check_action_shape(self, shape: tuple) -> None:
+        """A ``ValueError`` for an action that is not one per env (or one unbatched, for one env): ManiSkill checks
+        the shape only with an ``assert`` deep in its controller, which ``python -O`` removes."""
+        single = tuple(self._orig_single_action_space.shape)
+        accepted = [(self.num_envs, *single)] + ([single] if self.num_envs == 1 else [])
+        if shape not in accepted:
+            hint = "; affine takes its 3x4 matrix [R | t] row-major as 12 numbers" if self.control_mode == "affine" else ""
+            raise ValueError(
+                f"action of shape {shape} does not fit control_mode={self.control_mode!r} with num_envs={self.num_envs}: "
+                f"expected {' or '.join(str(a) for a in accepted)}{hint}"
+            )
 
     def _holding_tool_state(self, call, *args, **kwargs):
         """``call`` with what depends on the tool's pose computed at most once per pose (see :meth:`_per_pose`)."""
