@@ -1,4 +1,5 @@
-"""Unit quaternions (wxyz) to rotation matrices in few array operations, for torch and NumPy alike.
+"""Rotations: unit quaternions (wxyz) to rotation matrices in few array operations (torch and NumPy alike),
+rotation vectors to quaternions, and the Euler chain of the keratome's joints.
 
 Per-step code on one environment is bound by its count of small array calls (each ~5-10 us on the CPU), and the
 usual formulas (``1 - 2 (y y + z z)``, ``2 (x y - w z)``, ...) take some thirty; ManiSkill's ``quaternion_to_matrix``
@@ -62,3 +63,16 @@ def rotation_vector_to_quaternion(v: torch.Tensor) -> torch.Tensor:
     small = half < 1e-4
     scale = torch.where(small, 0.5 - half * half / 12, torch.sin(half) / torch.where(small, 1.0, 2 * half))
     return torch.cat([torch.cos(half), v * scale], -1)
+
+
+def euler_zyx_to_matrix(yaw: torch.Tensor, pitch: torch.Tensor, roll: torch.Tensor) -> torch.Tensor:
+    """(N,) angles (rad) -> (N, 3, 3) ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
+    cy, sy, cp, sp, cr, sr = yaw.cos(), yaw.sin(), pitch.cos(), pitch.sin(), roll.cos(), roll.sin()
+    return torch.stack(
+        [
+            torch.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+            torch.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+            torch.stack([-sp, cp * sr, cp * cr], -1),
+        ],
+        -2,
+    )

@@ -141,7 +141,7 @@ class TechniqueRules:
         """
         mm = 1e-3
         inside = entry_inside_limbus_m
-        max_width = blade_width_m + self.max_wound_excess_mm * mm + WIDTH_ALLOWANCE_VOXELS * voxel_size_m
+        max_width = self.max_wound_width_m(blade_width_m, voxel_size_m)
         lo_deg, hi_deg = self.blade_angle_deg
         flags = {
             "entry_too_posterior": (inside < self.entry_band_mm[0] * mm) | (limbus_cut > 0),
@@ -155,6 +155,19 @@ class TechniqueRules:
             "blunt_tear": torn_area_m2 > self.blunt_tear_area_mm2 * mm**2,
         }
         return ops_of(opened).stack([flags[f] for f in TECHNIQUE_FLAGS], -1)
+
+    def max_wound_width_m(self, blade_width_m: float, voxel_size_m: float) -> float:
+        """The widest an opening may measure (m): the blade, the rules' excess and the voxel measure's allowance."""
+        return blade_width_m + self.max_wound_excess_mm * 1e-3 + WIDTH_ALLOWANCE_VOXELS * voxel_size_m
+
+    def wound_within(self, entry_inside_limbus_m, tunnel_length_m, external_width_m, internal_width_m,
+                     blade_width_m: float, voxel_size_m: float):
+        """(B,) bool: a finished wound's measures (m) meet the entry band, tunnel and width rules (NaN: not)."""
+        mm, band, tunnel = 1e-3, self.entry_band_mm, self.tunnel_length_mm
+        max_width = self.max_wound_width_m(blade_width_m, voxel_size_m)
+        return ((entry_inside_limbus_m >= band[0] * mm) & (entry_inside_limbus_m <= band[1] * mm)
+                & (tunnel_length_m >= tunnel[0] * mm) & (tunnel_length_m <= tunnel[1] * mm)
+                & (external_width_m <= max_width) & (internal_width_m <= max_width))
 
     def gross_tear(self, torn_area_m2):
         """(B,) bool: a tear so large that it ends the episode as a failure (torch or NumPy, as given)."""

@@ -9,6 +9,7 @@ import torch
 import trimesh
 
 from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
+from mani_skill_cataract.anatomy.geometry import sample_eye_params
 from mani_skill_cataract.anatomy.meshes import STAGES, TISSUE_PARTS, weld
 from mani_skill_cataract.anatomy.params import PERIPHERAL_PACHYMETRY_RADIUS_MM
 from mani_skill_cataract.paths import EYE_ASSET_DIR
@@ -46,11 +47,11 @@ def test_out_of_range_and_unknown_parameters_are_rejected_by_name():
 
 
 def test_sampling_is_seeded_and_stays_in_range():
-    a = EyeParams.sample(np.random.default_rng(3))
-    b = EyeParams.sample(np.random.default_rng(3))
-    c = EyeParams.sample(np.random.default_rng(4))
+    a = sample_eye_params(np.random.default_rng(3))
+    b = sample_eye_params(np.random.default_rng(3))
+    c = sample_eye_params(np.random.default_rng(4))
     assert a == b and a != c
-    fixed = EyeParams.sample(np.random.default_rng(5), fixed={"pupil_diameter_mm": 6.5})
+    fixed = sample_eye_params(np.random.default_rng(5), fixed={"pupil_diameter_mm": 6.5})
     assert fixed.pupil_diameter_mm == 6.5  # __post_init__ already range-checked every other field
 
 

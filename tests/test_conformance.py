@@ -29,10 +29,7 @@ from mani_skill.utils.geometry.rotation_conversions import (
 )
 from mani_skill.utils.wrappers import CPUGymWrapper, RecordEpisode
 from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-from test_tissue_env import (  # the cut's start and direction
-    INTO,
-    start_at_temporal_limbus,
-)
+from helpers import INTO, start_at_temporal_limbus  # the cut's start and direction
 
 import mani_skill_cataract  # noqa: F401  (registers the env and the agents)
 from mani_skill_cataract.agents.keratome import CONTROL_MODES

@@ -9,7 +9,7 @@ import mani_skill_cataract  # noqa: F401
 from mani_skill_cataract.anatomy import EyeParams, build_geometry, tissue_at
 from mani_skill_cataract.surgeons import ReferenceSurgeon
 
-pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")]
 
 
 @pytest.fixture(scope="module")

@@ -302,7 +302,7 @@ def test_rest_keyframe_is_above_the_apex_blade_horizontal(env):
     _reset(env, "pd_ee_delta_pose", qpos=kf.qpos)
     p, r = _tcp(env)
     apex_z = float(build_geometry(EyeParams()).apex_z[0])
-    assert abs(p[2] - (apex_z + 0.008)) < 1e-6 and np.allclose(p[:2], 0)
+    assert 0.007 < p[2] - apex_z < 0.009 and np.allclose(p[:2], 0)  # about 8 mm above the default eye's apex
     np.testing.assert_allclose(r, np.eye(3), atol=1e-6)
 
 

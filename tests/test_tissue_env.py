@@ -4,7 +4,6 @@ Record -> replay of a cut (``--use-env-states`` reproduces the tissue state) is 
 """
 from __future__ import annotations
 
-import math
 
 import gymnasium as gym
 import numpy as np
@@ -12,21 +11,11 @@ import pytest
 import torch
 
 import mani_skill_cataract  # noqa: F401
+from helpers import INTO, start_at_temporal_limbus
 from mani_skill_cataract.anatomy import Tissue
 
 ENV_ID = "CataractIncision-v1"
-TILT = 0.44  # rad: the blade's plane about 25 deg from the iris plane
-INTO = np.array([-math.cos(TILT), 0.0, -math.sin(TILT), 0.0, 0.0, 0.0], dtype=np.float32)  # along the blade
 AWAY = np.array([[-0.012, 0.012, 0.028, 0.0, 0.3, 0.0]])  # a tool pose out of the cameras' way
-
-
-def start_at_temporal_limbus(env) -> None:
-    """Tip 0.3 mm outside the limbus, over the cornea's edge, blade pointing at the axis and tilted."""
-    u = env.unwrapped
-    g = u.eye.geometry
-    x = float(g.r_l[0]) + 0.3e-3
-    z = float(g.z_ca[0] + torch.sqrt(g.R_a**2 - (g.r_l[0] - 0.5e-3) ** 2)) + 0.3e-3
-    u.agent.robot.set_qpos(torch.tensor([[x, 0.0, z, math.pi, TILT, 0.0]]))
 
 
 @pytest.fixture(scope="module")

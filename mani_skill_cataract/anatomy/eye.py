@@ -10,7 +10,7 @@ import torch
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
-from mani_skill_cataract.anatomy.tissue import tissue_at
+from mani_skill_cataract.anatomy.labels import tissue_at
 from mani_skill_cataract.arrays import NumpyOps, ops_of
 from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir, cache_key, cached_folder
 

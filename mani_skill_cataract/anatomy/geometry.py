@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -273,6 +273,20 @@ def build_geometry(
     geo = EyeGeometry(**out)
     _finish_floor_heights(geo, plist)
     return geo
+
+
+def sample_eye_params(rng: np.random.Generator, fixed: Mapping[str, Any] | None = None) -> EyeParams:
+    """Draw every dimension uniformly inside its published range (domain randomisation), ``fixed`` fields kept at
+    the given values; combinations whose parts would intersect (say a large pupil over a wide lens in a shallow
+    chamber) are redrawn."""
+    for _ in range(100):
+        candidate = EyeParams.draw(rng, fixed)
+        try:
+            build_geometry(candidate, dtype=torch.float64)
+        except ValueError:
+            continue
+        return candidate
+    raise ValueError(f"no consistent eye found within the ranges with fixed={dict(fixed or {})}")
 
 
 def _derive_one(p: EyeParams) -> dict:

@@ -1,7 +1,7 @@
 """Meshes of every part of the eye at two levels of detail, and their procedural textures.
 
 Each tissue's mesh is the surface of revolution of its region in the (r, z) half plane, sampled from the
-same functions as :func:`~mani_skill_cataract.anatomy.tissue.tissue_at` (vessels are swept tubes, the
+same functions as :func:`~mani_skill_cataract.anatomy.labels.tissue_at` (vessels are swept tubes, the
 optic nerve a cylinder), so meshes and labels agree up to the sampling. Profiles include the points the
 anatomy is quoted at (apex, 4 mm pachymetry ring, limbus, lens poles), so measured dimensions are exact
 at the vertices.
@@ -36,7 +36,7 @@ import trimesh
 
 from mani_skill_cataract.anatomy.geometry import MM, EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.params import PERIPHERAL_PACHYMETRY_RADIUS_MM, EyeParams
-from mani_skill_cataract.anatomy.tissue import Tissue
+from mani_skill_cataract.anatomy.labels import Tissue
 
 STAGES = ("low_poly", "high_poly")
 

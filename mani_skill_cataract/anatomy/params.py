@@ -1,8 +1,8 @@
 """Dimensions of the parametric adult human eye, in millimetres.
 
-Every default lies inside the published adult range quoted in the project brief (see ../shared/BRIEF.md,
-"Anatomy"); each field's ``range`` metadata is that range and is what :meth:`EyeParams.sample` draws from
-for domain randomisation. Values outside their range are rejected: the geometry is only validated there.
+Every default lies inside its published adult range; each field's ``range`` metadata is that range and is what
+:meth:`EyeParams.draw` draws from for domain randomisation
+(:func:`~mani_skill_cataract.anatomy.geometry.sample_eye_params`). Values outside their range are rejected: the geometry is only validated there.
 Geometry derived from these numbers (globe radius, posterior corneal radius, ...) is computed in
 :mod:`mani_skill_cataract.anatomy.geometry`, in metres.
 """
@@ -14,7 +14,6 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
 import numpy as np
-import torch
 
 
 def _dim(default: float, lo: float, hi: float, doc: str):
@@ -77,25 +76,9 @@ class EyeParams:
         return cls(**overrides)
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, fixed: Mapping[str, Any] | None = None) -> "EyeParams":
-        """Draw every dimension uniformly inside its published range (domain randomisation).
-
-        ``fixed`` holds fields to keep at the given values instead of sampling them. Combinations whose parts
-        would intersect (say a large pupil over a wide lens in a shallow chamber) are redrawn.
-        """
-        from mani_skill_cataract.anatomy.geometry import build_geometry  # geometry imports this module
-
-        for _ in range(100):
-            candidate = cls._draw(rng, fixed)
-            try:
-                build_geometry(candidate, dtype=torch.float64)
-            except ValueError:
-                continue
-            return candidate
-        raise ValueError(f"no consistent eye found within the ranges with fixed={dict(fixed or {})}")
-
-    @classmethod
-    def _draw(cls, rng: np.random.Generator, fixed: Mapping[str, Any] | None) -> "EyeParams":
+    def draw(cls, rng: np.random.Generator, fixed: Mapping[str, Any] | None = None) -> "EyeParams":
+        """Every dimension drawn uniformly inside its published range, but those in ``fixed``; not checked for
+        consistency (:func:`~mani_skill_cataract.anatomy.geometry.sample_eye_params` redraws until it is)."""
         fixed = dict(fixed or {})
         values = {}
         for f in fields(cls):

@@ -88,8 +88,9 @@ from mani_skill.utils.structs.types import SceneConfig, SimConfig
 from mani_skill_cataract.agents.keratome import CONTROL_MODES, Keratome, keratome_uid_for_width, keratome_width_for_uid
 from mani_skill_cataract.anatomy import Eye, EyeParams, Tissue
 from mani_skill_cataract.anatomy.eye import mesh_dir
+from mani_skill_cataract.anatomy.geometry import sample_eye_params
 from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS_APPEARANCE, RENDER_MESH, RENDERED_PARTS, STAGES
-from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
+from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS
 from mani_skill_cataract.arrays import NumpyOps, ops_for_device
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
@@ -295,7 +296,7 @@ class CataractIncisionEnv(BaseEnv):
     def _load_scene(self, options: dict):
         if self.randomize_anatomy:
             params = [
-                EyeParams.sample(np.random.default_rng(int(self._batched_episode_rng[i].randint(2**31))), fixed=self.eye_overrides)
+                sample_eye_params(np.random.default_rng(int(self._batched_episode_rng[i].randint(2**31))), fixed=self.eye_overrides)
                 for i in range(self.num_envs)
             ]
         else:

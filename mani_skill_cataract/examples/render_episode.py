@@ -1,15 +1,15 @@
-"""Render an episode of the keratome approaching the temporal limbus, for each stage, to a video and PNGs.
+"""Render the reference surgeon's complete clear corneal incision, for each stage, to a video and PNGs.
 
     python -m mani_skill_cataract.examples.render_episode [--out runs/demo] [--stages low_poly high_poly]
 
-For each stage it writes ``<out>/<stage>/episode.mp4`` (the 512x512 human view beside the three 128x128
-sensor cameras) and PNGs of every camera at the first and last step, then prints where they are. A scripted
-controller (``pd_ee_delta_pose``) drives the blade tip to just above the clear cornea at the temporal limbus,
-blade pointing at the optical axis and tilted 25 degrees to the iris plane, the pose an incision starts from.
+For each stage it writes ``<out>/<stage>/episode.mp4`` (the 512x512 human view beside the three 128x128 sensor
+cameras) and PNGs of every camera at the first and the last step (the wound visible), then prints how the
+incision went. The surgeon (:mod:`mani_skill_cataract.surgeons.reference`) approaches, tilts the blade to the
+angle of a 2 mm tunnel, cuts through the stroma into the anterior chamber and, in the high-poly stage, withdraws
+along the same line; the low-poly stage ends when the wound opens.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -17,14 +17,13 @@ from typing import Literal
 import gymnasium as gym
 import imageio.v2 as imageio
 import numpy as np
-import torch
 import tyro
 from PIL import Image
-from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle, quaternion_to_matrix
 
 import mani_skill_cataract  # noqa: F401  (registers the task)
-from mani_skill_cataract.agents.keratome.controllers import euler_zyx_to_matrix
 from mani_skill_cataract.anatomy.meshes import STAGES
+from mani_skill_cataract.sectors import SECTOR_NAMES, check_sector
+from mani_skill_cataract.surgeons.reference import CONTROL_MODE, ReferenceSurgeon
 
 SENSORS = ("top", "side", "corner")
 
@@ -35,26 +34,11 @@ class Args:
     """folder for the videos and PNGs"""
     stages: list[Literal["low_poly", "high_poly"]] = field(default_factory=lambda: list(STAGES))
     """stages to render"""
-    steps: int = 120
-    """control steps (20 Hz)"""
+    sector: str = "right_2"
+    """the corneal sector to cut in (name or index 0-5): right_2 is the temporal one"""
     seed: int = 0
     video: bool = True
     """write episode.mp4 (PNGs are always written)"""
-    entry_inside_limbus_mm: float = 0.5
-    """how far inside the limbus the tip is aimed, on the temporal (+x) side"""
-    blade_tilt_deg: float = 25.0
-    """blade plane angle to the iris plane (a ~2 mm tunnel needs 20-30 degrees)"""
-
-
-def approach_action(env, target_p: torch.Tensor, target_r: torch.Tensor) -> torch.Tensor:
-    """Normalised pd_ee_delta_pose action moving the tip to ``target_p`` and the tool to ``target_r``."""
-    agent = env.unwrapped.agent
-    pose = agent.tcp_pose
-    dp = (target_p - pose.p) / agent.MAX_STEP_TRANSLATION_M
-    rot_err = matrix_to_axis_angle(target_r @ quaternion_to_matrix(pose.q).transpose(1, 2))
-    dr = rot_err / agent.MAX_STEP_ROTATION_RAD
-    norm = torch.linalg.norm(dr, dim=1, keepdim=True).clamp(min=1.0)
-    return torch.cat([dp.clamp(-1, 1), dr / norm], dim=1)
 
 
 def tile(obs, human: np.ndarray) -> np.ndarray:
@@ -73,18 +57,13 @@ def tile(obs, human: np.ndarray) -> np.ndarray:
 def render_stage(args: Args, stage: str) -> list[Path]:
     out = args.out / stage
     out.mkdir(parents=True, exist_ok=True)
-    env = gym.make("CataractIncision-v1", obs_mode="rgb", stage=stage, control_mode="pd_ee_delta_pose", render_mode="rgb_array")
-    obs, _ = env.reset(seed=args.seed)
-    eye = env.unwrapped.eye
-    g = eye.geometry
-    x = g.r_l - args.entry_inside_limbus_mm * 1e-3
-    z = g.z_ca + torch.sqrt(g.R_a**2 - x**2) + 0.3e-3  # 0.3 mm above the corneal surface
-    target_p = torch.stack([x, torch.zeros_like(x), z], dim=1)
-    # Blade pointing at the axis (-x), tip down by the tilt: yaw pi, pitch = tilt.
-    one = torch.ones_like(x)
-    target_r = euler_zyx_to_matrix(math.pi * one, math.radians(args.blade_tilt_deg) * one, 0 * one)
-    written = []
-    frames = []
+    sector = check_sector(int(args.sector) if args.sector.isdigit() else args.sector)
+    env = gym.make("CataractIncision-v1", obs_mode="rgb", stage=stage, control_mode=CONTROL_MODE,
+                   render_mode="rgb_array", target_sector=sector)
+    obs, info = env.reset(seed=args.seed)
+    surgeon = ReferenceSurgeon(env)
+    surgeon.reset(args.seed, info)
+    written, frames = [], []
 
     def snapshot(tag: str):
         human = env.render()[0].cpu().numpy()
@@ -98,18 +77,22 @@ def render_stage(args: Args, stage: str) -> list[Path]:
         return human
 
     frames.append(tile(obs, snapshot("start")))
-    for step in range(args.steps):
-        obs, *_ = env.step(approach_action(env, target_p, target_r))
-        if args.video and step < args.steps - 1:
+    for _ in range(env.spec.max_episode_steps):
+        obs, _, terminated, truncated, info = env.step(surgeon.act())
+        if bool(terminated | truncated):
+            break
+        if args.video:
             frames.append(tile(obs, env.render()[0].cpu().numpy()))
     frames.append(tile(obs, snapshot("end")))
     if args.video:
         path = out / "episode.mp4"
         imageio.mimwrite(path, frames, fps=20, macro_block_size=8)
         written.append(path)
-    tip = env.unwrapped.agent.tcp_pose.p[0].cpu().numpy() * 1e3
-    dist = float(obs["extra"]["edge_to_eye_distance_m"][0, 0]) * 1e3 if "extra" in obs else float("nan")
-    print(f"[{stage}] tip at ({tip[0]:.2f}, {tip[1]:.2f}, {tip[2]:.2f}) mm, sharp edge {dist:.2f} mm from the eye")
+    done = "success" if bool(info["success"]) else ("failure" if bool(info["fail"]) else "not complete")
+    sector_now = int(info["sector"][0])
+    print(f"[{stage}] {done} after {int(info['elapsed_steps'][0])} steps: wound in "
+          f"{SECTOR_NAMES[sector_now] if sector_now >= 0 else 'no sector'}, tunnel {float(info['tunnel_length_mm'][0]):.2f} mm, "
+          f"external opening {float(info['external_width_mm'][0]):.2f} mm wide")
     env.close()
     return written
 

@@ -54,11 +54,11 @@ import torch
 from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle, quaternion_to_matrix
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
-from mani_skill_cataract.agents.keratome.controllers import euler_zyx_to_matrix
+from mani_skill_cataract.rotations import euler_zyx_to_matrix
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
-from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS, Tissue, tissue_at
+from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS, Tissue, tissue_at
 from mani_skill_cataract.sectors import SectorLayout, check_sector
-from mani_skill_cataract.technique import TECHNIQUE_FLAGS, WIDTH_ALLOWANCE_VOXELS, TechniqueRules
+from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 
 CONTROL_MODE = "pd_ee_delta_pose"
 ENV_ID = "CataractIncision-v1"
@@ -122,7 +122,7 @@ class SurgeonParams:
     target_phi_rad: float | None = None
     jitter_fraction: float = 0.5
     seed: int = 0
-    tunnel_length_m: float = 2.0e-3
+    tunnel_length_m: float = 1.85e-3
     blade_angle_rad: float | None = None
     entry_offset_m: float = 0.15e-3
     speed: float = 1.0
@@ -640,14 +640,10 @@ def _wound_rules(env, info: dict) -> torch.Tensor:
     """(B,) bool: the wound's measures meet the env's technique rules (entry band, tunnel, widths). The high-poly
     stage flags these itself; the low-poly stage (lenient) does not, so for it they are checked here."""
     u = env.unwrapped
-    r = u.technique_rules
-    inside, tunnel = info["entry_inside_limbus_mm"].cpu(), info["tunnel_length_mm"].cpu()
-    widths = torch.stack([info["external_width_mm"], info["internal_width_mm"]], -1).cpu()
-    max_width = u.agent.blade.width_mm + r.max_wound_excess_mm + WIDTH_ALLOWANCE_VOXELS * u.tissue.grid.voxel_size_m * 1e3
-    return (
-        (inside >= r.entry_band_mm[0]) & (inside <= r.entry_band_mm[1])
-        & (tunnel >= r.tunnel_length_mm[0]) & (tunnel <= r.tunnel_length_mm[1])
-        & (widths <= max_width).all(-1)  # NaN (no opening) fails every comparison
+    m = {k: info[f"{k}_mm"].cpu().double() * 1e-3 for k in ("entry_inside_limbus", "tunnel_length", "external_width", "internal_width")}
+    return u.technique_rules.wound_within(
+        m["entry_inside_limbus"], m["tunnel_length"], m["external_width"], m["internal_width"],
+        u.agent.blade.width_m, u.tissue.grid.voxel_size_m,
     )
 
 

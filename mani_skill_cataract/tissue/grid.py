@@ -19,7 +19,7 @@ import torch
 
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.params import EyeParams
-from mani_skill_cataract.anatomy.tissue import Tissue, tissue_at
+from mani_skill_cataract.anatomy.labels import Tissue, tissue_at
 from mani_skill_cataract.arrays import NumpyOps, ops_of
 
 # Tissue that is stored (and can be cut): everything solid.

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
-from mani_skill_cataract.anatomy.tissue import Tissue
+from mani_skill_cataract.anatomy.labels import Tissue
 from mani_skill_cataract.arrays import NumpyOps, ops_for, resolve_backend
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 from mani_skill_cataract.tissue import kernel

@@ -14,7 +14,7 @@ import torch
 import trimesh
 
 from mani_skill_cataract.anatomy.geometry import EyeGeometry
-from mani_skill_cataract.anatomy.tissue import Tissue
+from mani_skill_cataract.anatomy.labels import Tissue
 from mani_skill_cataract.tissue.grid import VoxelGrid
 
 TILES = 4

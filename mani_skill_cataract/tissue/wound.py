@@ -48,7 +48,7 @@ import math
 import numpy as np
 import torch
 
-from mani_skill_cataract.anatomy.tissue import CORNEA_LAYERS
+from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS
 from mani_skill_cataract.arrays import NumpyOps, ops_of
 from mani_skill_cataract.tissue.grid import OPEN_ABOVE, OPEN_BELOW
 from mani_skill_cataract.tissue.model import TissueModel

@@ -41,7 +41,7 @@ from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle,
 from mani_skill.utils.structs import Pose
 from mani_skill.utils.structs.types import Array
 
-from mani_skill_cataract.rotations import quat_to_matrices, rotation_vector_to_quaternion
+from mani_skill_cataract.rotations import euler_zyx_to_matrix, quat_to_matrices, rotation_vector_to_quaternion
 
 _TWO_PI = 2 * math.pi
 
@@ -49,19 +49,6 @@ _TWO_PI = 2 * math.pi
 # ----------------------------------------------------------------------------------------------------------- #
 # Kinematics of the floating chain (batched torch)
 # ----------------------------------------------------------------------------------------------------------- #
-def euler_zyx_to_matrix(yaw: torch.Tensor, pitch: torch.Tensor, roll: torch.Tensor) -> torch.Tensor:
-    """(N,) angles (rad) -> (N, 3, 3) ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
-    cy, sy, cp, sp, cr, sr = yaw.cos(), yaw.sin(), pitch.cos(), pitch.sin(), roll.cos(), roll.sin()
-    return torch.stack(
-        [
-            torch.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-            torch.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-            torch.stack([-sp, cp * sr, cp * cr], -1),
-        ],
-        -2,
-    )
-
-
 def tool_pose_from_joints(qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Forward kinematics: (N, 6) joint values -> tip position (N, 3) m and rotation (N, 3, 3), root frame."""
     return qpos[:, :3], euler_zyx_to_matrix(qpos[:, 3], qpos[:, 4], qpos[:, 5])

@@ -48,15 +48,15 @@ from mani_skill_cataract.agents.keratome.controllers import (
     KeratomeEEPosControllerConfig,
     KeratomeEEPoseControllerConfig,
 )
-from mani_skill_cataract.anatomy import EyeParams, build_geometry
 from mani_skill_cataract.arrays import ops_of
 from mani_skill_cataract.paths import KERATOME_ASSET_DIR
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 
 CONTROL_MODES: tuple[str, ...] = ("pd_ee_delta_pose", "pd_ee_delta_pos", "affine", "pd_joint_delta_pos", "pd_joint_pos")
 """The keratome's control modes; the first is ManiSkill's default."""
-CORNEAL_APEX_Z_M = float(build_geometry(EyeParams()).apex_z[0])  # the default eye's apex, for the rest pose
-REST_HEIGHT_ABOVE_APEX_M = 0.008
+# The tool's own rest pose, in the task's frame (the globe's centre at the origin): 20.5 mm up, 8 mm above an adult
+# corneal apex (about 12.5 mm). The env places the tool for each episode; the agent needs no eye.
+REST_TIP_HEIGHT_M = 0.0205
 
 
 @register_agent()
@@ -89,7 +89,7 @@ class Keratome(BaseAgent):
     keyframes = dict(
         # Tip 8 mm above the corneal apex, blade horizontal, pointing along +x.
         rest=Keyframe(
-            qpos=np.array([0.0, 0.0, CORNEAL_APEX_Z_M + REST_HEIGHT_ABOVE_APEX_M, 0.0, 0.0, 0.0]),
+            qpos=np.array([0.0, 0.0, REST_TIP_HEIGHT_M, 0.0, 0.0, 0.0]),
             pose=sapien.Pose(),
         )
     )

@@ -1,0 +1,19 @@
+"""Helpers the test modules share (a test module imports none of the others)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+TILT = 0.44  # rad: the blade's plane about 25 deg from the iris plane
+INTO = np.array([-math.cos(TILT), 0.0, -math.sin(TILT), 0.0, 0.0, 0.0], dtype=np.float32)  # along the blade
+
+
+def start_at_temporal_limbus(env) -> None:
+    """Tip 0.3 mm outside the limbus, over the cornea's edge, blade pointing at the axis and tilted."""
+    u = env.unwrapped
+    g = u.eye.geometry
+    x = float(g.r_l[0]) + 0.3e-3
+    z = float(g.z_ca[0] + torch.sqrt(g.R_a**2 - (g.r_l[0] - 0.5e-3) ** 2)) + 0.3e-3
+    u.agent.robot.set_qpos(torch.tensor([[x, 0.0, z, math.pi, TILT, 0.0]]))
