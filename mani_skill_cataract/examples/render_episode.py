@@ -77,7 +77,7 @@ def render_stage(args: Args, stage: str) -> list[Path]:
         return human
 
     frames.append(tile(obs, snapshot("start")))
-    for _ in range(env.spec.max_episode_steps):
+    for _ in range(env.unwrapped.spec.max_episode_steps or 200):
         obs, _, terminated, truncated, info = env.step(surgeon.act())
         if bool(terminated | truncated):
             break
