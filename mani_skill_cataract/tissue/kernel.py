@@ -48,6 +48,31 @@ def _key(x, y, z, origin, h, shape):
     return int(ci) * (shape[1] * shape[2]) + int(cj) * shape[2] + int(ck)
 
 
+@numba.njit(cache=True, inline="always")
+def _key_off(p, r, o, origin, h, shape):
+    """The voxel key of world point ``p`` (3,) moved by tool-frame offset ``o`` (3,) under rotation ``r``."""
+    return _key(p[0] + (r[0, 0] * o[0] + r[0, 1] * o[1] + r[0, 2] * o[2]),
+                p[1] + (r[1, 0] * o[0] + r[1, 1] * o[1] + r[1, 2] * o[2]),
+                p[2] + (r[2, 0] * o[0] + r[2, 1] * o[1] + r[2, 2] * o[2]), origin, h, shape)
+
+
+@numba.njit(cache=True, inline="always")
+def _remove(ids, runs, n, env_bit0, bit_masks, removed, counts, run_label, out_bits, n_out):
+    """Remove the intact voxels among the first ``n`` looked-up ``ids``, counting them by label into ``counts``
+    and listing their bits in ``out_bits`` from ``n_out`` on; returns the new ``n_out``."""
+    for c in range(n):
+        if ids[c] < 0:
+            continue
+        bit = env_bit0 + ids[c]
+        word, mask = bit >> 5, bit_masks[bit & 31]
+        if (removed[word] & mask) == 0:
+            removed[word] |= mask
+            counts[run_label[runs[c]]] += 1
+            out_bits[n_out] = bit
+            n_out += 1
+    return n_out
+
+
 @numba.njit(cache=True)
 def _find(keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps, last_run, ids, runs):
     """Voxel ids (-1 where no stored voxel) and runs of the first ``n`` voxel keys, into ``ids`` and ``runs`` (as
@@ -214,16 +239,7 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
             n_lookup += 1
         _find(lookup, n_lookup, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps, last_run,
               ids, runs)
-        for c in range(n_sweep):
-            if ids[c] < 0:
-                continue
-            bit = env_bit0 + ids[c]
-            word, mask = bit >> 5, bit_masks[bit & 31]
-            if (removed[word] & mask) == 0:
-                removed[word] |= mask
-                step_cut[b, run_label[runs[c]]] += 1
-                cut_bits[n_cut] = bit
-                n_cut += 1
+        n_cut = _remove(ids, runs, n_sweep, env_bit0, bit_masks, removed, step_cut[b], run_label, cut_bits, n_cut)
         # Blunt contact: samples in intact tissue (after the cuts) indent it by their distance to free space.
         n_contact = 0
         for m in range(n_blunt):
@@ -235,11 +251,7 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
             label = run_label[runs[n_sweep + m]]
             n = 4 * probe_count[label]
             for p in range(n):
-                o = probe_offsets[p]
-                probe_keys[p] = _key(
-                    blunt_pts[m, 0] + (r[0, 0] * o[0] + r[0, 1] * o[1] + r[0, 2] * o[2]),
-                    blunt_pts[m, 1] + (r[1, 0] * o[0] + r[1, 1] * o[1] + r[1, 2] * o[2]),
-                    blunt_pts[m, 2] + (r[2, 0] * o[0] + r[2, 1] * o[1] + r[2, 2] * o[2]), origin, h, shape)
+                probe_keys[p] = _key_off(blunt_pts[m], r, probe_offsets[p], origin, h, shape)
             _find(probe_keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps, last_run,
                   probe_ids, probe_runs)
             depth = math.inf
@@ -260,23 +272,11 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
         for c in range(n_contact):  # tears, once every sample has probed this step's tissue: each its patch
             m = tearing[c]
             for e in range(n_patch):
-                o = tear_offsets[e]
-                patch_keys[e] = _key(
-                    blunt_pts[m, 0] + (r[0, 0] * o[0] + r[0, 1] * o[1] + r[0, 2] * o[2]),
-                    blunt_pts[m, 1] + (r[1, 0] * o[0] + r[1, 1] * o[1] + r[1, 2] * o[2]),
-                    blunt_pts[m, 2] + (r[2, 0] * o[0] + r[2, 1] * o[1] + r[2, 2] * o[2]), origin, h, shape)
+                patch_keys[e] = _key_off(blunt_pts[m], r, tear_offsets[e], origin, h, shape)
             _find(patch_keys, n_patch, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps,
                   last_run, patch_ids, patch_runs)
-            for e in range(n_patch):
-                if patch_ids[e] < 0:
-                    continue
-                bit = env_bit0 + patch_ids[e]
-                word, mask = bit >> 5, bit_masks[bit & 31]
-                if (removed[word] & mask) == 0:
-                    removed[word] |= mask
-                    step_torn[b, run_label[patch_runs[e]]] += 1
-                    torn_bits[n_torn] = bit
-                    n_torn += 1
+            n_torn = _remove(patch_ids, patch_runs, n_patch, env_bit0, bit_masks, removed, step_torn[b], run_label,
+                             torn_bits, n_torn)
     for b in range(n_env):
         for label in range(cut_count.shape[1]):
             cut_count[b, label] += step_cut[b, label]

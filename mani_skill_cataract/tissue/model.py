@@ -19,8 +19,8 @@ Per environment the state is one bit per stored voxel (removed or not) plus cumu
 3. **tears**: while a sample's indentation stays within its tissue's elastic limit (:data:`ELASTIC_LIMIT_M`) the
    tissue only deforms; past it the sample tears its share of the blade: the voxels of the square patch of the
    blade's mid-plane it stands for (``blunt_spacing_m`` on a side), removed and counted as torn. Each torn voxel is
-   ``voxel_size**2`` of torn surface, so the torn area (:attr:`TissueModel.torn_area_m2`) reads the same at any
-   voxel size.
+   ``voxel_size**2`` of torn surface (:attr:`TissueModel.torn_area_m2`): a patch tears about as much area at any
+   voxel size, though a trembling blade re-tears thinner sheets at finer voxels.
 
 The load is not carried from step to step: corneal stress relaxes with a time constant of about 10 ms (Kling
 2014, PLoS One e104904), a fifth of a control step, so it is what the blade's pose presses now, and it is gone
@@ -33,11 +33,11 @@ runs batched in torch (:mod:`~mani_skill_cataract.arrays`).
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 import torch
 
-from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy.labels import Tissue
 from mani_skill_cataract.arrays import NumpyOps, ops_for, resolve_backend
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
@@ -46,8 +46,6 @@ from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
 
 NUM_LABELS = len(Tissue)
 LABEL_BITS = (NUM_LABELS - 1).bit_length()
-BLUNT_SPACING_M = 0.1e-3  # blunt parts are sampled this finely (or at the voxel size, if coarser)
-EDGE_CLEARANCE_M = 0.03e-3  # blunt samples keep this far (or a voxel) from the sharp edges
 PROBE_STEP_M = 0.025e-3  # indentation is probed this finely (or at half a voxel, if finer)
 # Tool-frame directions an indentation is probed in: the face normal both ways, then across the width both ways.
 PROBE_DIRECTIONS = ((0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))
@@ -93,51 +91,16 @@ def _elastic_limit_m(thickness_m: float, modulus_pa: float | None) -> float:
 ELASTIC_LIMIT_M = {label: _elastic_limit_m(*layer) for label, layer in TISSUE_LAYERS.items()}
 
 
-def blade_samples(blade: BladeGeometry, voxel_size_m: float) -> dict[str, torch.Tensor]:
-    """Tool-frame samples of the blade for a voxel size (float64 numpy -> torch).
+class Cutter(Protocol):
+    """What the model needs of a blade: its samples for a voxel size (the keratome's
+    :class:`~mani_skill_cataract.agents.keratome.blade.BladeGeometry` is one)."""
 
-    ``edge`` (K, 3) points along both sharp edges at most half a voxel apart, with ``edge_normal`` (K, 3) their
-    outward in-plane normals; ``corners`` (3, 3) the tip and the two shoulders, whose triangle holds the edges;
-    ``blunt`` (M, 3) mid-plane samples of the blunt parts with ``blunt_area`` (M,) the blade's plan area (m^2) each
-    stands for.
-    """
-    h = voxel_size_m
-    edges = blade.sharp_edges  # (2, [tip, shoulder], 3)
-    pts, normals = [], []
-    for e, sign in ((edges[0], 1.0), (edges[1], -1.0)):
-        d = e[1] - e[0]
-        n = int(math.ceil(np.linalg.norm(d) / (h / 2))) + 1
-        t = np.linspace(0.0, 1.0, n)[:, None]
-        pts.append(e[0] + t * d)
-        normal = np.array([abs(d[1]), sign * abs(d[0]), 0.0])  # in-plane, pointing away from the blade
-        normals.append(np.broadcast_to(normal / np.linalg.norm(normal), (n, 3)))
-    edge = np.concatenate(pts)
-    edge_normal = np.concatenate(normals)
-    edge_normal[np.all(np.abs(edge) < 1e-12, axis=1)] = [1.0, 0.0, 0.0]  # the tip leads straight ahead
-
-    s = max(h, BLUNT_SPACING_M)
-    clear = max(h, EDGE_CLEARANCE_M)
-    xs = np.arange(blade.rear_x_m + s / 2, 0.0, s)
-    ys = np.arange(-blade.half_width_m + s / 2, blade.half_width_m, s)
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    gx, gy = gx.ravel(), gy.ravel()
-    tan = math.tan(blade.tip_half_angle_rad)
-    # Inside the plate and behind the front edges by the clearance (distance to the edge line y = -x tan).
-    edge_dist = (-gx * tan - np.abs(gy)) * math.cos(blade.tip_half_angle_rad)
-    keep = (np.abs(gy) <= blade.half_width_m) & (edge_dist >= clear)
-    gx, gy = gx[keep], gy[keep]
-    plate = np.stack([gx, gy, np.zeros_like(gx)], 1)
-    plate_area = np.full(len(gx), s * s)
-    cap = blade.shaft_capsule
-    n_shaft = int(math.ceil(np.linalg.norm(cap.p1 - cap.p0) / s))
-    ts = (np.arange(n_shaft) + 0.5) / n_shaft
-    shaft = cap.p0 + ts[:, None] * (cap.p1 - cap.p0)
-    shaft_area = np.full(n_shaft, 2 * cap.radius_m * np.linalg.norm(cap.p1 - cap.p0) / n_shaft)
-    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
-    return dict(
-        edge=as_t(edge), edge_normal=as_t(edge_normal), corners=as_t(np.stack([edges[0, 0], edges[0, 1], edges[1, 1]])),
-        blunt=as_t(np.concatenate([plate, shaft])), blunt_area=as_t(np.concatenate([plate_area, shaft_area])),
-    )
+    def cutter_samples(self, voxel_size_m: float) -> dict:
+        """Tool-frame samples (tool frame: the tip at the origin, +x toward it, +z normal to the blade's face), as
+        float64 arrays: ``edge`` (K, 3) points along the sharp edges at most half a voxel apart, with
+        ``edge_normal`` (K, 3) their outward in-plane normals (z = 0); ``corners`` (3, 3) the tip and the two
+        shoulders, whose triangle holds the edges; ``blunt`` (M, 3) samples of the blunt parts' mid-plane with
+        ``blunt_area`` (M,) the plan area (m^2) each stands for; and ``blunt_spacing_m``, their spacing."""
 
 
 def check_elastic_limits(limits: dict | None) -> dict:
@@ -180,16 +143,17 @@ class TissueModel:
     rounding (see :mod:`~mani_skill_cataract.tissue.kernel`).
     """
 
-    def __init__(self, grid: VoxelGrid, blade: BladeGeometry, num_envs: int, device: torch.device | str = "cpu",
+    def __init__(self, grid: VoxelGrid, cutter: Cutter, num_envs: int, device: torch.device | str = "cpu",
                  elastic_limit_m: dict | None = None, backend: str | None = None):
         self.grid = grid.to(device)
         self.num_envs = num_envs
         self.device = torch.device(device)
         self.backend = resolve_backend(self.device, backend)
         self.ops = ops_for(self.backend)
-        self.samples = {k: v.to(self.device) for k, v in blade_samples(blade, grid.voxel_size_m).items()}
+        samples = dict(cutter.cutter_samples(grid.voxel_size_m))
+        self.blunt_spacing_m = float(samples.pop("blunt_spacing_m"))  # each blunt sample stands for this squared of blade
+        self.samples = {k: torch.as_tensor(np.ascontiguousarray(v), dtype=torch.float64, device=self.device) for k, v in samples.items()}
         h = grid.voxel_size_m
-        self.blunt_spacing_m = max(h, BLUNT_SPACING_M)  # each blunt sample stands for this squared of blade
         self.torn_voxel_area_m2 = h * h  # the torn surface each torn voxel is
         # The patch a tearing sample tears: its share of the blade's mid-plane, at the voxel size.
         n = max(1, round(self.blunt_spacing_m / h))
@@ -296,7 +260,7 @@ class TissueModel:
     @property
     def torn_area_m2(self) -> torch.Tensor:
         """(num_envs,) area (m^2) of the tissue torn so far: each torn voxel is ``voxel_size**2`` of torn surface (a
-        tear removes the patch of the blade's plane that was overloaded), so this reads the same at any voxel size."""
+        tear removes the patch of the blade's plane that was overloaded)."""
         return self.torn_count.sum(1).to(torch.float64) * self.torn_voxel_area_m2
 
     def is_removed(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:

@@ -35,6 +35,8 @@ BLADE_WIDTHS_MM: tuple[float, ...] = (2.2, 2.4, 2.75)
 DEFAULT_BLADE_WIDTH_MM: float = 2.75
 
 ArrayLike = Union[np.ndarray, torch.Tensor]
+BLUNT_SPACING_M = 0.1e-3  # the tissue model's blunt samples are this far apart (or a voxel, if coarser)
+EDGE_CLEARANCE_M = 0.03e-3  # blunt samples keep this far (or a voxel) from the sharp edges
 
 
 class Capsule(NamedTuple):
@@ -174,6 +176,47 @@ class BladeGeometry:
     def handle_capsule(self) -> Capsule:
         x0 = self.rear_x_m - self.shaft_length_m
         return Capsule(np.array([x0, 0.0, 0.0]), np.array([x0 - self.handle_length_m, 0.0, 0.0]), self.handle_radius_m)
+
+    def cutter_samples(self, voxel_size_m: float) -> dict:
+        """The blade sampled for the voxel tissue model at a voxel size: its sharp edges, and the blunt plate and
+        shaft behind them (float64 arrays, keyed as :meth:`mani_skill_cataract.tissue.model.Cutter.cutter_samples`
+        says)."""
+        h = voxel_size_m
+        edges = self.sharp_edges  # (2, [tip, shoulder], 3)
+        pts, normals = [], []
+        for e, sign in ((edges[0], 1.0), (edges[1], -1.0)):
+            d = e[1] - e[0]
+            n = int(math.ceil(np.linalg.norm(d) / (h / 2))) + 1
+            t = np.linspace(0.0, 1.0, n)[:, None]
+            pts.append(e[0] + t * d)
+            normal = np.array([abs(d[1]), sign * abs(d[0]), 0.0])  # in-plane, pointing away from the blade
+            normals.append(np.broadcast_to(normal / np.linalg.norm(normal), (n, 3)))
+        edge = np.concatenate(pts)
+        edge_normal = np.concatenate(normals)
+        edge_normal[np.all(np.abs(edge) < 1e-12, axis=1)] = [1.0, 0.0, 0.0]  # the tip leads straight ahead
+
+        s = max(h, BLUNT_SPACING_M)
+        clear = max(h, EDGE_CLEARANCE_M)
+        xs = np.arange(self.rear_x_m + s / 2, 0.0, s)
+        ys = np.arange(-self.half_width_m + s / 2, self.half_width_m, s)
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        gx, gy = gx.ravel(), gy.ravel()
+        tan = math.tan(self.tip_half_angle_rad)
+        # Inside the plate and behind the front edges by the clearance (distance to the edge line y = -x tan).
+        edge_dist = (-gx * tan - np.abs(gy)) * math.cos(self.tip_half_angle_rad)
+        keep = (np.abs(gy) <= self.half_width_m) & (edge_dist >= clear)
+        gx, gy = gx[keep], gy[keep]
+        plate = np.stack([gx, gy, np.zeros_like(gx)], 1)
+        plate_area = np.full(len(gx), s * s)
+        cap = self.shaft_capsule
+        n_shaft = int(math.ceil(np.linalg.norm(cap.p1 - cap.p0) / s))
+        ts = (np.arange(n_shaft) + 0.5) / n_shaft
+        shaft = cap.p0 + ts[:, None] * (cap.p1 - cap.p0)
+        shaft_area = np.full(n_shaft, 2 * cap.radius_m * np.linalg.norm(cap.p1 - cap.p0) / n_shaft)
+        return dict(
+            edge=edge, edge_normal=edge_normal, corners=np.stack([edges[0, 0], edges[0, 1], edges[1, 1]]),
+            blunt=np.concatenate([plate, shaft]), blunt_area=np.concatenate([plate_area, shaft_area]), blunt_spacing_m=s,
+        )
 
     def blade_half_thickness_at(self, x: ArrayLike, y: ArrayLike) -> ArrayLike:
         """Half-thickness (m) of the plate at tool-frame points (x, y); 0 outside the plate's outline.
