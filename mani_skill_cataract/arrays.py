@@ -275,3 +275,11 @@ def ops_for_device(device: torch.device):
 def ops_for(backend: str):
     """The array operations of a backend's batched step (the compiled step's state is NumPy views as well)."""
     return TorchOps if backend == "torch" else NumpyOps
+
+
+def state_rows(x, dtype: torch.dtype, device) -> torch.Tensor:
+    """State values as (B, D) rows of ``dtype`` on ``device``: replay passes one env's state unbatched (D,), and a
+    flat state vector holds integers as float32 (exactly: rounded back)."""
+    x = torch.as_tensor(x, device=device)
+    x = x[None] if x.dim() == 1 else x
+    return torch.round(x.to(torch.float64)).to(dtype) if x.is_floating_point() else x.to(dtype)

@@ -337,6 +337,27 @@ def test_a_copied_model_steps_its_own_state():
     assert not torch.equal(twin.removed, removed)
 
 
+def test_the_model_saves_and_restores_its_own_state_exactly():
+    """state_dict() -> more cuts -> load_state_dict() gives back the removed voxels and counts, also from the float32
+    of a flat state vector, unbatched for one env (as replay passes it), or into one env of a batch."""
+    grid = slab_grid(0.05 * MM)
+    model = TissueModel(grid, BLADE, 2)
+    walk = _random_walk(20, seed=4)
+    for before, after in walk[:10]:
+        model.step(before, after)
+    saved = model.state_dict()
+    assert all(v.shape[0] == 2 and v.dim() == 2 for v in saved.values())
+    for before, after in walk[10:]:
+        model.step(before, after)
+    assert not torch.equal(model.removed, saved["removed"].view(torch.int32))
+    model.load_state_dict({k: v.to(torch.float32) for k, v in saved.items()})
+    assert torch.equal(model.removed.view(torch.int16), saved["removed"]) and torch.equal(model.torn_count, saved["torn"])
+    assert not model.stress_m3.any() and not model.step_cut.any()
+    fresh = TissueModel(grid, BLADE, 2)
+    fresh.load_state_dict({k: v[1] for k, v in saved.items()}, torch.tensor([0]))  # env 1's state, unbatched, into env 0
+    assert torch.equal(fresh.removed[0], model.removed[1]) and not fresh.removed[1].any()
+
+
 def test_a_wrong_backend_is_refused_with_the_accepted_ones():
     with pytest.raises(ValueError, match=r"backend='cupy' is not accepted; use one of \('numba', 'numpy', 'torch'\) or None"):
         TissueModel(slab_grid(0.1 * MM), BLADE, 1, backend="cupy")

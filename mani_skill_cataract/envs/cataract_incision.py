@@ -91,7 +91,7 @@ from mani_skill_cataract.anatomy.eye import mesh_dir
 from mani_skill_cataract.anatomy.geometry import sample_eye_params
 from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS_APPEARANCE, RENDER_MESH, RENDERED_PARTS, STAGES
 from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS
-from mani_skill_cataract.arrays import NumpyOps, ops_for_device
+from mani_skill_cataract.arrays import NumpyOps, ops_for_device, state_rows
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
@@ -809,9 +809,7 @@ class CataractIncisionEnv(BaseEnv):
         # replay then misses): leave it out.
         state = {k: v for k, v in super().get_state_dict().items() if not (isinstance(v, dict) and not v)}
         if self.tissue is not None:
-            t = self.tissue
-            # int16 halves of the bit words: exact in the float32 of get_state()'s flat vector.
-            state["tissue"] = dict(removed=t.removed.clone().view(torch.int16), cut=t.cut_count.clone(), torn=t.torn_count.clone())
+            state["tissue"] = self.tissue.state_dict()
             # Per-episode task state: the surgeon's target (drawn at reset, which replays skip) and what the
             # incision has done so far.
             state["task"] = dict(
@@ -828,17 +826,9 @@ class CataractIncisionEnv(BaseEnv):
             return
         idx = slice(None) if env_idx is None else env_idx
         t = self.tissue
-
-        def rows(x, dtype):
-            x = torch.as_tensor(x, device=self.device)
-            x = x[None] if x.dim() == 1 else x  # replay passes one env's state unbatched
-            return torch.round(x.to(torch.float64)).to(dtype) if x.is_floating_point() else x.to(dtype)
-
-        t.removed[idx] = rows(tissue["removed"], torch.int16).view(torch.int32)
-        t.cut_count[idx] = rows(tissue["cut"], torch.int64)
-        t.torn_count[idx] = rows(tissue["torn"], torch.int64)
-        for x in (t.step_cut, t.step_torn, t.stress_m3, t.indentation_m, self._new_flags):
-            x[idx] = 0
+        rows = lambda x, dtype: state_rows(x, dtype, self.device)  # noqa: E731
+        t.load_state_dict(tissue, env_idx)
+        self._new_flags[idx] = 0
         envs = torch.arange(self.num_envs) if env_idx is None else torch.as_tensor(env_idx)
         self._repaint_wound(envs.tolist())
         envs = envs.to(self.device)

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.labels import Tissue
-from mani_skill_cataract.arrays import NumpyOps, ops_for, resolve_backend
+from mani_skill_cataract.arrays import NumpyOps, ops_for, resolve_backend, state_rows
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 from mani_skill_cataract.tissue import kernel
 from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
@@ -256,6 +256,23 @@ class TissueModel:
         for t in (self.removed, self.cut_count, self.torn_count, self.step_cut, self.step_torn, self.stress_m3,
                   self.indentation_m):
             t[idx] = 0  # in place: the step's arrays are views of these
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The cut state, each value (num_envs, D): the removed bits as int16 halves of their words (exact in the
+        float32 of ManiSkill's flat state vector) and the cumulative counts. The step's load is not state: it
+        relaxes within a step."""
+        return dict(removed=self.removed.clone().view(torch.int16), cut=self.cut_count.clone(), torn=self.torn_count.clone())
+
+    def load_state_dict(self, state: dict, env_idx: torch.Tensor | None = None) -> None:
+        """Restore :meth:`state_dict`'s values into all envs or ``env_idx``'s; values may be unbatched (D,) for one
+        env (as replay passes them) and of any dtype that holds them exactly (float32 from a flat state vector)."""
+        idx = slice(None) if env_idx is None else env_idx
+        rows = lambda x, dtype: state_rows(x, dtype, self.device)  # noqa: E731
+        self.removed[idx] = rows(state["removed"], torch.int16).view(torch.int32)  # in place: the step views these
+        self.cut_count[idx] = rows(state["cut"], torch.int64)
+        self.torn_count[idx] = rows(state["torn"], torch.int64)
+        for t in (self.step_cut, self.step_torn, self.stress_m3, self.indentation_m):
+            t[idx] = 0
 
     @property
     def torn_area_m2(self) -> torch.Tensor:
