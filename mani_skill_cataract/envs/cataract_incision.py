@@ -51,10 +51,7 @@ Task (the reference paper's, see the brief): cut a complete clear corneal incisi
   distance to the cornea's geometric centre (the centroid of its solid). High poly: minus
   ``reward_technique_penalty`` for each technique flag raised this step. ``normalized_dense``: dense divided by
   its largest possible magnitude (:attr:`CataractIncisionEnv.reward_scale`), so in [-1, 1]. ``sparse``: success
-  minus fail. ``none``. The defaults make success dominate any shaping an episode can collect: 200 steps of
-  correct cuts give at most 200 * 0.05 = 10 < 20, approaching from 15 mm away 1.5; the time penalty makes
-  hovering cost; failure costs as much as success earns, so a timeout (at worst -2) beats a failure. Every
-  constant is a gym.make kwarg registered with its default, so trajectory files record them.
+  minus fail. ``none``. The constants and why they are what they are: :class:`~mani_skill_cataract.reward.RewardParams`.
 - Sectors (:mod:`mani_skill_cataract.sectors`): ``target_sector`` is one sector (index 0-5 or name), a list to
   draw from per episode (seeded, kept in the env state), or None (all six); ``sector_layout`` ``"symmetric"`` or
   ``"paper"``; ``observe_target=True`` adds its one-hot (6) to ``obs["extra"]["target_sector"]``.
@@ -94,6 +91,7 @@ from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS
 from mani_skill_cataract.arrays import NumpyOps, ops_for_device, state_rows
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
+from mani_skill_cataract.reward import RewardParams
 from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout, angle_about_axis, check_sectors, half_of_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
@@ -122,15 +120,8 @@ WOUND_INDEX_KEYS = ("sector", "half", "perforations")
 _WRONG_HIGH = (Tissue.SCLERA, Tissue.VEIN, Tissue.ARTERY, Tissue.IRIS, Tissue.LENS_CAPSULE, Tissue.LENS, Tissue.OPTIC_NERVE)
 WRONG_TISSUES = {"high_poly": _WRONG_HIGH, "low_poly": _WRONG_HIGH + (Tissue.LIMBUS,)}
 
-# The reward's constants (see the module docstring): registered as kwargs so that trajectory files record them.
-DEFAULT_REWARD = dict(
-    reward_correct=0.05,
-    reward_success=20.0,
-    reward_fail=-20.0,
-    reward_time_penalty=0.01,
-    reward_distance_per_mm=0.1,
-    reward_technique_penalty=2.0,
-)
+# The reward's constants, registered as kwargs so that trajectory files record them.
+DEFAULT_REWARD = RewardParams().kwargs()
 
 
 def _needs_rendering(obs_mode: str | None) -> bool:
@@ -207,15 +198,10 @@ class CataractIncisionEnv(BaseEnv):
         self.sector_layout = SectorLayout.named(sector_layout)
         self.observe_target = bool(observe_target)
         self.technique_rules = TechniqueRules.from_kwargs(technique_rules)
-        self.reward_params = {}
-        for name, value in dict(
-            reward_correct=reward_correct, reward_success=reward_success, reward_fail=reward_fail,
-            reward_time_penalty=reward_time_penalty, reward_distance_per_mm=reward_distance_per_mm,
-            reward_technique_penalty=reward_technique_penalty,
-        ).items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{name}={value!r} is not accepted; give a finite number")
-            self.reward_params[name] = float(value)
+        self.reward_params = RewardParams(
+            correct=reward_correct, success=reward_success, fail=reward_fail, time_penalty=reward_time_penalty,
+            distance_per_mm=reward_distance_per_mm, technique_penalty=reward_technique_penalty,
+        )
         reward_mode = kwargs.get("reward_mode") or (args[2] if len(args) > 2 else None)
         if self.voxel_size_m is None and reward_mode is None:
             kwargs["reward_mode"] = reward_mode = "none"  # the scene alone: nothing to reward
@@ -603,12 +589,9 @@ class CataractIncisionEnv(BaseEnv):
     @property
     def reward_scale(self) -> float:
         """The largest magnitude a dense reward step can take: ``normalized_dense`` divides by it."""
-        p = self.reward_params
-        penalty = len(TECHNIQUE_FLAGS) * abs(p["reward_technique_penalty"]) if self.stage == "high_poly" else 0.0
         # The tip moves at most one step's translation (per axis) per step; rotations turn about the tip.
-        d_mm = math.sqrt(3) * self.agent.MAX_STEP_TRANSLATION_M * 1e3
-        shaping = abs(p["reward_time_penalty"]) + abs(p["reward_distance_per_mm"]) * d_mm
-        return max(abs(p["reward_success"]), abs(p["reward_fail"]) + penalty, abs(p["reward_correct"]) + penalty, shaping + penalty)
+        flags = len(TECHNIQUE_FLAGS) if self.stage == "high_poly" else 0
+        return self.reward_params.scale(flags, self.agent.MAX_STEP_TRANSLATION_M * 1e3)
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         p, ops, v = self.reward_params, self._ops, self._ops.view  # NumPy views on the CPU, as in evaluate()
@@ -616,12 +599,12 @@ class CataractIncisionEnv(BaseEnv):
         tip = ops.stack([v(self._tcp_before)[:, :3], v(self._tool_state()[0])[:, :3]])  # before, after
         distance = ops.norm(tip - v(self.eye.cornea_center_m))
         delta_d_mm = 1e3 * (distance[0] - distance[1])
-        shaping = -p["reward_time_penalty"] + p["reward_distance_per_mm"] * delta_d_mm
-        reward = ops.where(correct, p["reward_correct"], shaping)
-        reward = ops.where(v(info["fail"]), p["reward_fail"], reward)
-        reward = ops.where(v(info["success"]), p["reward_success"], reward)
+        shaping = -p.time_penalty + p.distance_per_mm * delta_d_mm
+        reward = ops.where(correct, p.correct, shaping)
+        reward = ops.where(v(info["fail"]), p.fail, reward)
+        reward = ops.where(v(info["success"]), p.success, reward)
         if self.stage == "high_poly":
-            reward = reward - p["reward_technique_penalty"] * ops.astype(v(self._new_flags).sum(1), ops.float32)
+            reward = reward - p.technique_penalty * ops.astype(v(self._new_flags).sum(1), ops.float32)
         return ops.tensor(ops.astype(reward, ops.float32))
 
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
