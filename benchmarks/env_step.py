@@ -16,6 +16,7 @@ the median over rounds of the per-round ratio (all environments of a round ran w
 Goals: issue 2, with rgb, low poly >= 0.8 and high poly >= 0.5 of the bare scene; issue 4, the complete task
 >= 0.7 of the bare scene with state obs and >= 0.8 with rgb.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,9 +25,9 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from mani_skill.utils.registration import register_env
 
 import mani_skill_cataract  # noqa: F401  (registers the task)
-from mani_skill.utils.registration import register_env
 from mani_skill_cataract.anatomy import Eye
 from mani_skill_cataract.envs.cataract_incision import CataractIncisionEnv
 from mani_skill_cataract.surgeons import ReferenceSurgeon
@@ -80,9 +81,13 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--obs-modes", nargs="+", default=["state", "rgb"])
     parser.add_argument("--control-mode", default="pd_ee_delta_pose")
-    parser.add_argument("--sensor-size", type=int, default=None,
-                        help="width and height of the three cameras (default: the env's 128); a small size leaves "
-                             "what rendering costs whatever the pixels (geometry, draws)")
+    parser.add_argument(
+        "--sensor-size",
+        type=int,
+        default=None,
+        help="width and height of the three cameras (default: the env's 128); a small size leaves "
+        "what rendering costs whatever the pixels (geometry, draws)",
+    )
     args = parser.parse_args()
 
     rng = np.random.default_rng(0)
@@ -101,7 +106,9 @@ def main() -> None:
         "task high_poly, surgeon": dict(task, stage="high_poly", surgeon=True),
     }
     size = f", cameras {args.sensor_size}x{args.sensor_size}" if args.sensor_size else ""
-    print(f"CataractIncision-v1 env.step, 1 env, CPU sim, control {args.control_mode}, {args.steps} steps x {args.rounds} rounds{size}")
+    print(
+        f"CataractIncision-v1 env.step, 1 env, CPU sim, control {args.control_mode}, {args.steps} steps x {args.rounds} rounds{size}"
+    )
     for obs_mode in args.obs_modes:
         drivers = {}
         for name, spec in variants.items():

@@ -16,6 +16,7 @@
 
 Every check runs even when an earlier one fails; exits non-zero if any failed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,13 +32,18 @@ from mani_skill_cataract.surgeons import ReferenceSurgeon, SurgeonParams
 
 
 def check_batch(num_envs: int, out: Path) -> None:
-    env = gym.make("CataractIncision-v1", num_envs=num_envs, sim_backend="physx_cuda", obs_mode="rgb+depth+segmentation")
+    env = gym.make(
+        "CataractIncision-v1", num_envs=num_envs, sim_backend="physx_cuda", obs_mode="rgb+depth+segmentation"
+    )
     obs, _ = env.reset(seed=0)
     u = env.unwrapped
     eye_ids = [v for k, v in u.segmentation_ids.items() if not k.startswith("keratome/") and k != "drape"]
     for cam in ("top", "side", "corner"):
         data = obs["sensor_data"][cam]
-        assert data["rgb"].shape == (num_envs, 128, 128, 3) and data["rgb"].dtype == torch.uint8, (cam, data["rgb"].shape)
+        assert data["rgb"].shape == (num_envs, 128, 128, 3) and data["rgb"].dtype == torch.uint8, (
+            cam,
+            data["rgb"].shape,
+        )
         assert data["rgb"].device.type == "cuda", data["rgb"].device
         seg = data["segmentation"][..., 0]
         share = torch.isin(seg, torch.tensor(eye_ids, device=seg.device)).float().mean(dim=(1, 2))
@@ -76,7 +82,9 @@ def surgeon_actions(steps: int) -> torch.Tensor:
 
 def check_cpu_cuda_cut(steps: int) -> None:
     actions, cpu_removed = surgeon_actions(steps)
-    env = gym.make("CataractIncision-v1", num_envs=1, sim_backend="physx_cuda", obs_mode="state", control_mode="pd_ee_delta_pose")
+    env = gym.make(
+        "CataractIncision-v1", num_envs=1, sim_backend="physx_cuda", obs_mode="state", control_mode="pd_ee_delta_pose"
+    )
     env.reset(seed=0)
     for a in actions:
         env.step(a[None].cuda())
@@ -89,8 +97,14 @@ def check_cpu_cuda_cut(steps: int) -> None:
 
 
 def check_partial_reset_of_wounds(num_envs: int, steps: int) -> None:
-    env = gym.make("CataractIncision-v1", num_envs=num_envs, sim_backend="physx_cuda", obs_mode="state",
-                   control_mode="pd_ee_delta_pose", target_sector="right_2")
+    env = gym.make(
+        "CataractIncision-v1",
+        num_envs=num_envs,
+        sim_backend="physx_cuda",
+        obs_mode="state",
+        control_mode="pd_ee_delta_pose",
+        target_sector="right_2",
+    )
     env.reset(seed=0)
     u = env.unwrapped
     surgeon = ReferenceSurgeon(env, SurgeonParams.for_sector("right_2"))
@@ -107,7 +121,9 @@ def check_partial_reset_of_wounds(num_envs: int, steps: int) -> None:
     kept[idx] = False
     assert int(u.tissue.removed[idx].abs().sum()) == 0 and int(info["tissue_cut"][idx].sum()) == 0
     assert torch.equal(u.tissue.removed[kept], before[kept]), "a partial reset changed other envs' wounds"
-    assert bool((info["external_width_mm"][idx] == 0).all()) and torch.equal(info["external_width_mm"][kept], width[kept])
+    assert bool((info["external_width_mm"][idx] == 0).all()) and torch.equal(
+        info["external_width_mm"][kept], width[kept]
+    )
     print(f"partial reset of {idx.tolist()} with wounds: those cleared, the other {int(kept.sum())} kept")
     env.close()
 
@@ -116,8 +132,14 @@ def throughput(num_envs: int, steps: int, stage: str, obs_mode: str = "rgb") -> 
     """(env-steps/s, torch's peak GPU allocation GiB, the device's memory in use GiB) of the complete task with
     random actions."""
     torch.cuda.reset_peak_memory_stats()
-    env = gym.make("CataractIncision-v1", num_envs=num_envs, sim_backend="physx_cuda", obs_mode=obs_mode, stage=stage,
-                   reward_mode="dense")
+    env = gym.make(
+        "CataractIncision-v1",
+        num_envs=num_envs,
+        sim_backend="physx_cuda",
+        obs_mode=obs_mode,
+        stage=stage,
+        reward_mode="dense",
+    )
     env.reset(seed=0)
     action = torch.zeros((num_envs,) + env.unwrapped.single_action_space.shape, device=env.unwrapped.device)
     for _ in range(5):
@@ -144,8 +166,11 @@ def main() -> None:
         raise SystemExit("gpu_check needs a CUDA device")
     print(f"device: {torch.cuda.get_device_name()}")
     failed = []
-    checks = [("batch", lambda: check_batch(args.num_envs, args.out)), ("cpu-cuda cut", lambda: check_cpu_cuda_cut(200)),
-              ("partial reset of wounds", lambda: check_partial_reset_of_wounds(args.num_envs, 200))]
+    checks = [
+        ("batch", lambda: check_batch(args.num_envs, args.out)),
+        ("cpu-cuda cut", lambda: check_cpu_cuda_cut(200)),
+        ("partial reset of wounds", lambda: check_partial_reset_of_wounds(args.num_envs, 200)),
+    ]
     for name, check in checks:
         try:
             check()
@@ -156,8 +181,10 @@ def main() -> None:
         for stage in ("low_poly", "high_poly"):
             for obs_mode in ("state", "rgb"):
                 sps, peak, used = throughput(n, args.steps, stage, obs_mode)
-                print(f"{stage} {obs_mode}: {sps:.0f} env-steps/s at {n} envs; GPU memory: torch peak {peak:.2f} GiB, "
-                      f"device in use {used:.2f} GiB")
+                print(
+                    f"{stage} {obs_mode}: {sps:.0f} env-steps/s at {n} envs; GPU memory: torch peak {peak:.2f} GiB, "
+                    f"device in use {used:.2f} GiB"
+                )
     if failed:
         raise SystemExit(f"failed: {', '.join(failed)}")
 

@@ -15,6 +15,7 @@ Each row: successes out of episodes and the reasons of the rest (technique flags
 terminal complication, ``timeout``). The figure to read is the success rate; the 0 um row is the baseline of the
 same run. Writes ``runs/robustness/robustness.csv``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -57,8 +58,15 @@ class Args:
 
 
 def make_env(args: Args, stage: str):
-    return gym.make(ENV_ID, stage=stage, obs_mode="state", render_backend="none", control_mode=CONTROL_MODE,
-                    target_sector=args.target_sector, voxel_size_m=args.voxel_size_m)
+    return gym.make(
+        ENV_ID,
+        stage=stage,
+        obs_mode="state",
+        render_backend="none",
+        control_mode=CONTROL_MODE,
+        target_sector=args.target_sector,
+        voxel_size_m=args.voxel_size_m,
+    )
 
 
 def outcome(info: dict, terminated: bool) -> str:
@@ -82,14 +90,26 @@ def tremor_rows(args: Args) -> list[dict]:
                 reasons, t0 = Counter(), time.perf_counter()
                 for i in range(args.episodes):
                     seed = args.seed + i
-                    params = SurgeonParams(tremor_m=amp * 1e-6, tremor_rad=math.radians(amp / 100),
-                                           tremor_everywhere=mode == "every", seed=seed)
+                    params = SurgeonParams(
+                        tremor_m=amp * 1e-6,
+                        tremor_rad=math.radians(amp / 100),
+                        tremor_everywhere=mode == "every",
+                        seed=seed,
+                    )
                     r = run_episode(env, seed=seed, params=params)
                     reasons[outcome(r["info"], bool(r["terminated"][0]))] += 1
-                rows.append(dict(test="tremor", stage=stage, mode=mode if amp else "-", amplitude_um=amp,
-                                 successes=reasons.pop("success", 0), episodes=args.episodes,
-                                 reasons="; ".join(f"{k} {v}" for k, v in reasons.most_common()),
-                                 seconds=round(time.perf_counter() - t0, 1)))
+                rows.append(
+                    dict(
+                        test="tremor",
+                        stage=stage,
+                        mode=mode if amp else "-",
+                        amplitude_um=amp,
+                        successes=reasons.pop("success", 0),
+                        episodes=args.episodes,
+                        reasons="; ".join(f"{k} {v}" for k, v in reasons.most_common()),
+                        seconds=round(time.perf_counter() - t0, 1),
+                    )
+                )
                 print(format_row(rows[-1]), flush=True)
         env.close()
     return rows
@@ -121,8 +141,13 @@ def bc_row(args: Args) -> dict:
     x, y = torch.cat(obs_list), torch.cat(act_list)
     mean, std = x.mean(0), x.std(0).clamp(min=1e-6)
     torch.manual_seed(args.seed)
-    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 256),
-                              torch.nn.ReLU(), torch.nn.Linear(256, y.shape[1]))
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x.shape[1], 256),
+        torch.nn.ReLU(),
+        torch.nn.Linear(256, 256),
+        torch.nn.ReLU(),
+        torch.nn.Linear(256, y.shape[1]),
+    )
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     xn = (x - mean) / std
     for _ in range(args.bc_epochs):
@@ -144,22 +169,33 @@ def bc_row(args: Args) -> dict:
                 break
         reasons[outcome(info, terminated)] += 1
     env.close()
-    row = dict(test=f"bc ({args.bc_demos} demos, {len(x)} transitions, loss {float(loss):.1e})", stage="high_poly",
-               mode="-", amplitude_um=0.0, successes=reasons.pop("success", 0), episodes=args.bc_episodes,
-               reasons="; ".join(f"{k} {v}" for k, v in reasons.most_common()), seconds=round(time.perf_counter() - t0, 1))
+    row = dict(
+        test=f"bc ({args.bc_demos} demos, {len(x)} transitions, loss {float(loss):.1e})",
+        stage="high_poly",
+        mode="-",
+        amplitude_um=0.0,
+        successes=reasons.pop("success", 0),
+        episodes=args.bc_episodes,
+        reasons="; ".join(f"{k} {v}" for k, v in reasons.most_common()),
+        seconds=round(time.perf_counter() - t0, 1),
+    )
     print(format_row(row), flush=True)
     return row
 
 
 def format_row(row: dict) -> str:
-    return (f"{row['test']:<10} {row['stage']:<9} {row['mode']:<6} {row['amplitude_um']:>5.0f} um  "
-            f"{row['successes']:>3}/{row['episodes']:<3} ({row['successes'] / row['episodes']:.2f})  "
-            f"{row['seconds']:>6.1f} s  {row['reasons']}")
+    return (
+        f"{row['test']:<10} {row['stage']:<9} {row['mode']:<6} {row['amplitude_um']:>5.0f} um  "
+        f"{row['successes']:>3}/{row['episodes']:<3} ({row['successes'] / row['episodes']:.2f})  "
+        f"{row['seconds']:>6.1f} s  {row['reasons']}"
+    )
 
 
 def main(args: Args) -> None:
     if args.episodes < 1 or args.bc_demos < 1 or args.bc_episodes < 1:
-        raise ValueError(f"episodes ({args.episodes}), bc_demos ({args.bc_demos}) and bc_episodes ({args.bc_episodes}) must be >= 1")
+        raise ValueError(
+            f"episodes ({args.episodes}), bc_demos ({args.bc_demos}) and bc_episodes ({args.bc_episodes}) must be >= 1"
+        )
     rows = tremor_rows(args)
     if args.bc:
         rows.append(bc_row(args))

@@ -30,6 +30,7 @@ other and multiply its time; ``--torch-threads 1`` shows the cost without that (
 printed). Goals (issue 3): at the default 0.05 mm the model adds at most 10 % to a
 state-obs step; at 0.01 mm a model step costs at most 2 ms for one environment.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +44,8 @@ import torch
 
 import mani_skill_cataract  # noqa: F401  (registers the task)
 from mani_skill_cataract.anatomy.params import EyeParams
-from mani_skill_cataract.paths import cache_dir
 from mani_skill_cataract.arrays import BACKENDS
+from mani_skill_cataract.paths import cache_dir
 from mani_skill_cataract.tissue.model import TissueModel
 from mani_skill_cataract.tissue.store import grid_for_eye
 
@@ -132,19 +133,37 @@ def main() -> None:
     parser.add_argument("--approach-steps", type=int, default=12)
     parser.add_argument("--approach-mm", type=float, default=6.0, help="approach start, behind the incision start")
     parser.add_argument("--control-mode", default="pd_ee_delta_pose")
-    parser.add_argument("--torch-threads", type=int, default=None,
-                        help="torch.set_num_threads (default: torch's own); 1 avoids thread stalls on a busy machine")
-    parser.add_argument("--backend", choices=BACKENDS, default="numba",
-                        help="the tissue model's step: compiled (the CPU's default) or batched NumPy / torch")
+    parser.add_argument(
+        "--torch-threads",
+        type=int,
+        default=None,
+        help="torch.set_num_threads (default: torch's own); 1 avoids thread stalls on a busy machine",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="numba",
+        help="the tissue model's step: compiled (the CPU's default) or batched NumPy / torch",
+    )
     args = parser.parse_args()
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
-    # reward_mode "none" for both: the env refuses a reward without the model, and the reward is not the model's cost.
-    make = lambda h: gym.make(ENV_ID, obs_mode="state", render_backend="none", reward_mode="none",  # noqa: E731
-                              control_mode=args.control_mode, voxel_size_m=h)
 
-    print(f"{ENV_ID} tissue model, 1 env, CPU sim, obs state, render_backend none, control {args.control_mode}, "
-          f"torch threads {torch.get_num_threads()}, model step {args.backend}")
+    # reward_mode "none" for both: the env refuses a reward without the model, and the reward is not the model's cost.
+    def make(h):
+        return gym.make(
+            ENV_ID,
+            obs_mode="state",
+            render_backend="none",
+            reward_mode="none",
+            control_mode=args.control_mode,
+            voxel_size_m=h,
+        )
+
+    print(
+        f"{ENV_ID} tissue model, 1 env, CPU sim, obs state, render_backend none, control {args.control_mode}, "
+        f"torch threads {torch.get_num_threads()}, model step {args.backend}"
+    )
     print(f"grid cache: {cache_dir()}")
 
     # 1. Grids: build (or load) each one first, before any timing, so a build does not disturb the rounds.
@@ -157,10 +176,19 @@ def main() -> None:
         grid = grid_for_eye(params, mm * 1e-3)
         seconds = time.perf_counter() - t0
         cached = set(grids_dir.glob("*.pt")) == before
-        build[mm] = dict(seconds=seconds, cached=cached, voxels=grid.num_voxels, static=grid.static_bytes,
-                         runs=len(grid.run_key), shape=grid.shape)
-        print(f"  grid {mm:g} mm: {'loaded from cache' if cached else 'built'} in {seconds:.1f} s, "
-              f"{grid.num_voxels / 1e6:.2f}M voxels, {len(grid.run_key) / 1e6:.2f}M runs, shape {grid.shape}", flush=True)
+        build[mm] = dict(
+            seconds=seconds,
+            cached=cached,
+            voxels=grid.num_voxels,
+            static=grid.static_bytes,
+            runs=len(grid.run_key),
+            shape=grid.shape,
+        )
+        print(
+            f"  grid {mm:g} mm: {'loaded from cache' if cached else 'built'} in {seconds:.1f} s, "
+            f"{grid.num_voxels / 1e6:.2f}M voxels, {len(grid.run_key) / 1e6:.2f}M runs, shape {grid.shape}",
+            flush=True,
+        )
         del grid
 
     # 2. Envs: the model off, and one per size (their grids now come from the cache).
@@ -172,7 +200,9 @@ def main() -> None:
         build[mm]["env_s"] = time.perf_counter() - t0
         u = envs[mm].unwrapped
         if args.backend != u.tissue.backend:  # the same model with another step (its state is still clear)
-            u.tissue = TissueModel(u.tissue.grid, u.agent.blade, u.num_envs, u.device, u.elastic_limit_m, backend=args.backend)
+            u.tissue = TissueModel(
+                u.tissue.grid, u.agent.blade, u.num_envs, u.device, u.elastic_limit_m, backend=args.backend
+            )
         model = u.tissue
         build[mm]["state"] = model.removed.numel() * model.removed.element_size()
         timers[mm] = Timed(model)
@@ -181,20 +211,26 @@ def main() -> None:
 
     names = list(envs)
     results = {name: [] for name in names}
-    print(f"{len(names)} envs x {args.rounds} rounds: {args.approach_steps} approach + 2 x {args.cut_steps} incision steps",
-          flush=True)
+    print(
+        f"{len(names)} envs x {args.rounds} rounds: {args.approach_steps} approach + 2 x {args.cut_steps} incision steps",
+        flush=True,
+    )
     for r in range(args.rounds):
-        order = names[r % len(names):] + names[: r % len(names)]
+        order = names[r % len(names) :] + names[: r % len(names)]
         for name in order:
             results[name].append(episode(envs[name], timers.get(name), args))
 
     off = results["off"]
     print("\nmemory and build")
-    print(f"  {'voxel':>7s} {'tissue voxels':>14s} {'cut state/env':>14s} {'grid static':>12s} {'grid build':>11s} {'cached':>7s} {'env make':>9s}")
+    print(
+        f"  {'voxel':>7s} {'tissue voxels':>14s} {'cut state/env':>14s} {'grid static':>12s} {'grid build':>11s} {'cached':>7s} {'env make':>9s}"
+    )
     for mm in args.sizes_mm:
         b = build[mm]
-        print(f"  {mm:5g}mm {b['voxels'] / 1e6:13.2f}M {mb(b['state']):>14s} {mb(b['static']):>12s} "
-              f"{b['seconds']:10.1f}s {'yes' if b['cached'] else 'no':>7s} {b['env_s']:8.1f}s")
+        print(
+            f"  {mm:5g}mm {b['voxels'] / 1e6:13.2f}M {mb(b['state']):>14s} {mb(b['static']):>12s} "
+            f"{b['seconds']:10.1f}s {'yes' if b['cached'] else 'no':>7s} {b['env_s']:8.1f}s"
+        )
 
     def ratio(rows, key):
         return statistics.median(row[key] / o[key] for row, o in zip(rows, off))
@@ -203,32 +239,50 @@ def main() -> None:
         return statistics.median(row[key] for row in rows) * scale
 
     print("\nenv.step, model off vs on (medians over rounds; time ratio = step time on / off)")
-    print(f"  {'':7s} {'---------------- incision ----------------':>52s} {'-------------- approach (fast path) -----------':>48s}")
-    print(f"  {'voxel':>7s} {'steps/s':>8s} {'time ratio':>11s} {'model ms':>9s} {'share':>6s} {'max ms':>7s} {'cut':>9s} {'torn':>5s} "
-          f"{'steps/s':>9s} {'time ratio':>11s} {'model ms':>9s} {'written':>8s}")
-    print(f"  {'off':>7s} {1 / med(off, 'cut_s'):8.1f} {'':>11s} {'':>9s} {'':>6s} {'':>7s} {'':>9s} {'':>5s} {1 / med(off, 'approach_s'):9.1f}")
+    print(
+        f"  {'':7s} {'---------------- incision ----------------':>52s} {'-------------- approach (fast path) -----------':>48s}"
+    )
+    print(
+        f"  {'voxel':>7s} {'steps/s':>8s} {'time ratio':>11s} {'model ms':>9s} {'share':>6s} {'max ms':>7s} {'cut':>9s} {'torn':>5s} "
+        f"{'steps/s':>9s} {'time ratio':>11s} {'model ms':>9s} {'written':>8s}"
+    )
+    print(
+        f"  {'off':>7s} {1 / med(off, 'cut_s'):8.1f} {'':>11s} {'':>9s} {'':>6s} {'':>7s} {'':>9s} {'':>5s} {1 / med(off, 'approach_s'):9.1f}"
+    )
     summary = {}
     for mm in args.sizes_mm:
         rows = results[mm]
         share = statistics.median(row["cut_model_s"] / o["cut_s"] for row, o in zip(rows, off))
         summary[mm] = dict(ratio=ratio(rows, "cut_s"), model_ms=med(rows, "cut_model_s", 1e3), share=share)
-        print(f"  {mm:5g}mm {1 / med(rows, 'cut_s'):8.1f} {summary[mm]['ratio']:11.3f} {summary[mm]['model_ms']:9.3f} {share:6.3f} "
-              f"{med(rows, 'cut_model_max_s', 1e3):7.2f} {rows[-1]['cut_voxels']:9d} {rows[-1]['torn_voxels']:5d} "
-              f"{1 / med(rows, 'approach_s'):9.1f} {ratio(rows, 'approach_s'):11.3f} {med(rows, 'approach_model_s', 1e3):9.4f} "
-              f"{max(row['approach_written'] for row in rows):8d}")
+        print(
+            f"  {mm:5g}mm {1 / med(rows, 'cut_s'):8.1f} {summary[mm]['ratio']:11.3f} {summary[mm]['model_ms']:9.3f} {share:6.3f} "
+            f"{med(rows, 'cut_model_max_s', 1e3):7.2f} {rows[-1]['cut_voxels']:9d} {rows[-1]['torn_voxels']:5d} "
+            f"{1 / med(rows, 'approach_s'):9.1f} {ratio(rows, 'approach_s'):11.3f} {med(rows, 'approach_model_s', 1e3):9.4f} "
+            f"{max(row['approach_written'] for row in rows):8d}"
+        )
     print("  (share: model ms / the model-off step; time ratio: the env step, task measures included, on / off;")
     print("   cut/torn: voxels removed over one incision; max ms: median over rounds of the slowest model step;")
     print("   written: approach steps that wrote state (looked voxels up), 0 = the fast path every step)")
 
     print("\ngoals")
     for mm, label, met, value in (
-        (0.05, f"at 0.05 mm the model adds <= {GOAL_SHARE_DEFAULT:.0%} to a state-obs step",
-         lambda s: s["share"] <= GOAL_SHARE_DEFAULT, lambda s: f"adds {s['share']:+.1%}; with the task's measures the step takes x{s['ratio']:.2f}"),
-        (0.01, f"at 0.01 mm a model step costs <= {GOAL_MS_FINEST:g} ms (1 env)",
-         lambda s: s["model_ms"] <= GOAL_MS_FINEST, lambda s: f"{s['model_ms']:.2f} ms"),
+        (
+            0.05,
+            f"at 0.05 mm the model adds <= {GOAL_SHARE_DEFAULT:.0%} to a state-obs step",
+            lambda s: s["share"] <= GOAL_SHARE_DEFAULT,
+            lambda s: f"adds {s['share']:+.1%}; with the task's measures the step takes x{s['ratio']:.2f}",
+        ),
+        (
+            0.01,
+            f"at 0.01 mm a model step costs <= {GOAL_MS_FINEST:g} ms (1 env)",
+            lambda s: s["model_ms"] <= GOAL_MS_FINEST,
+            lambda s: f"{s['model_ms']:.2f} ms",
+        ),
     ):
         s = summary.get(mm)
-        verdict = "not measured (size not in --sizes-mm)" if s is None else f"{'MET' if met(s) else 'NOT MET'} ({value(s)})"
+        verdict = (
+            "not measured (size not in --sizes-mm)" if s is None else f"{'MET' if met(s) else 'NOT MET'} ({value(s)})"
+        )
         print(f"  {label}: {verdict}")
     for env in envs.values():
         env.close()

@@ -2,6 +2,7 @@
 
 Importing the package registers the ``keratome`` agent and the ``CataractIncision-v1`` task with ManiSkill.
 """
+
 __version__ = "0.1.0"
 
 from mani_skill_cataract.agents import keratome  # noqa: F401

@@ -8,6 +8,7 @@ state stays in torch tensors, which the env, the state dict and the wound code r
 torch, batched over thousands of environments. Only the operations whose names or signatures differ between the two
 are here; operators (``+``, ``@``, ``&``, ``<<``, indexing) are shared.
 """
+
 from __future__ import annotations
 
 import functools
@@ -26,9 +27,29 @@ class TorchOps:
     name = "torch"
     float32, float64, int64 = torch.float32, torch.float64, torch.int64
     cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, minimum, unique, amin, amax = (
-        torch.cat, torch.stack, torch.where, torch.floor, torch.sqrt, torch.sin, torch.acos, torch.atan2, torch.rad2deg,
-        torch.remainder, torch.maximum, torch.minimum, torch.unique, torch.amin, torch.amax)
-    bincount, isin, isnan, nan_to_num, eigh = torch.bincount, torch.isin, torch.isnan, torch.nan_to_num, torch.linalg.eigh
+        torch.cat,
+        torch.stack,
+        torch.where,
+        torch.floor,
+        torch.sqrt,
+        torch.sin,
+        torch.acos,
+        torch.atan2,
+        torch.rad2deg,
+        torch.remainder,
+        torch.maximum,
+        torch.minimum,
+        torch.unique,
+        torch.amin,
+        torch.amax,
+    )
+    bincount, isin, isnan, nan_to_num, eigh = (
+        torch.bincount,
+        torch.isin,
+        torch.isnan,
+        torch.nan_to_num,
+        torch.linalg.eigh,
+    )
 
     @staticmethod
     def view(t: torch.Tensor) -> torch.Tensor:
@@ -147,8 +168,21 @@ class NumpyOps:
     name = "numpy"
     float32, float64, int64 = np.float32, np.float64, np.int64
     cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, minimum, amin, amax = (
-        np.concatenate, np.stack, np.where, np.floor, np.sqrt, np.sin, np.arccos, np.arctan2, np.rad2deg, np.remainder,
-        np.maximum, np.minimum, np.amin, np.amax)
+        np.concatenate,
+        np.stack,
+        np.where,
+        np.floor,
+        np.sqrt,
+        np.sin,
+        np.arccos,
+        np.arctan2,
+        np.rad2deg,
+        np.remainder,
+        np.maximum,
+        np.minimum,
+        np.amin,
+        np.amax,
+    )
     bincount, isnan, nan_to_num, eigh = np.bincount, np.isnan, np.nan_to_num, np.linalg.eigh
 
     @staticmethod
@@ -255,7 +289,9 @@ def resolve_backend(device: torch.device, backend: str | None = None) -> str:
     if backend is None:
         backend = "numba" if device.type == "cpu" else "torch"
     if backend not in BACKENDS:
-        raise ValueError(f"backend={backend!r} is not accepted; use one of {BACKENDS} or None (numba on the CPU, torch elsewhere)")
+        raise ValueError(
+            f"backend={backend!r} is not accepted; use one of {BACKENDS} or None (numba on the CPU, torch elsewhere)"
+        )
     if backend != "torch" and device.type != "cpu":
         raise ValueError(f"backend={backend!r} needs tensors on the CPU, not on {device}; use backend='torch' or None")
     return backend

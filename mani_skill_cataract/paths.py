@@ -1,4 +1,5 @@
 """Where the generated assets live (in a checkout and in an installed wheel alike), and the cache."""
+
 import hashlib
 import json
 import os

@@ -5,6 +5,7 @@ through Mesa's lavapipe (software Vulkan) instead, with no flag from the user; `
 turns rendering off for state-only use. The check happens once per process, since SAPIEN binds its renderer
 once.
 """
+
 from __future__ import annotations
 
 import functools

@@ -5,6 +5,7 @@
 ManiSkill's ``python -m mani_skill.trajectory.replay_trajectory`` imports only ManiSkill's own tasks; this
 takes the same flags (``--help``) after importing ``mani_skill_cataract``.
 """
+
 from __future__ import annotations
 
 from mani_skill.trajectory import replay_trajectory

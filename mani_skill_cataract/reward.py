@@ -5,6 +5,7 @@ record it. The defaults make success dominate any shaping an episode can collect
 most 200 * 0.05 = 10 < 20, approaching from 15 mm away 1.5; the time penalty makes hovering cost; failure costs as
 much as success earns, so a timeout (at worst -2) beats a failure.
 """
+
 from __future__ import annotations
 
 import math

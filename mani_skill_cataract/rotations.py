@@ -5,6 +5,7 @@ Per-step code on one environment is bound by its count of small array calls (eac
 usual formulas (``1 - 2 (y y + z z)``, ``2 (x y - w z)``, ...) take some thirty; ManiSkill's ``quaternion_to_matrix``
 about twenty. :func:`quat_to_matrices` takes three, and gives the transpose as well.
 """
+
 from __future__ import annotations
 
 import functools
@@ -18,9 +19,15 @@ def _quat_matrix_coefficients() -> torch.Tensor:
     c = torch.zeros(4, 4, 2, 3, 3, dtype=torch.float64)
     w, x, y, z = range(4)
     for (i, j), terms in {
-        (0, 0): [(-2, y, y), (-2, z, z)], (0, 1): [(2, x, y), (-2, w, z)], (0, 2): [(2, x, z), (2, w, y)],
-        (1, 0): [(2, x, y), (2, w, z)], (1, 1): [(-2, x, x), (-2, z, z)], (1, 2): [(2, y, z), (-2, w, x)],
-        (2, 0): [(2, x, z), (-2, w, y)], (2, 1): [(2, y, z), (2, w, x)], (2, 2): [(-2, x, x), (-2, y, y)],
+        (0, 0): [(-2, y, y), (-2, z, z)],
+        (0, 1): [(2, x, y), (-2, w, z)],
+        (0, 2): [(2, x, z), (2, w, y)],
+        (1, 0): [(2, x, y), (2, w, z)],
+        (1, 1): [(-2, x, x), (-2, z, z)],
+        (1, 2): [(2, y, z), (-2, w, x)],
+        (2, 0): [(2, x, z), (-2, w, y)],
+        (2, 1): [(2, y, z), (2, w, x)],
+        (2, 2): [(-2, x, x), (-2, y, y)],
     }.items():
         for coef, a, b in terms:
             c[a, b, 0, i, j] = coef
@@ -33,7 +40,9 @@ _IDENTITIES = torch.eye(3, dtype=torch.float64).expand(2, 3, 3).contiguous()
 
 
 @functools.lru_cache(maxsize=None)
-def quat_matrix_constants(device: torch.device, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+def quat_matrix_constants(
+    device: torch.device, dtype: torch.dtype = torch.float64
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The constants of :func:`quat_to_matrices` on ``device``: (16, 18) coefficients and two identities (2, 3, 3).
 
     Made once per device and dtype and shared: read them, never write to them.

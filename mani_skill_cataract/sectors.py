@@ -21,6 +21,7 @@ Halves: index 0 = right (sectors 0-2), 1 = left (3-5). The default layout is sym
 quarters of the clock face (chance levels 25 % left, 75 % right) by an accident of its mesh. Any split is a
 :class:`SectorLayout` with the right half's boundary angles as parameters.
 """
+
 from __future__ import annotations
 
 import math
@@ -137,9 +138,7 @@ def check_sector(sector: int | str) -> int:
             index = -1
         if 0 <= index < len(SECTOR_NAMES):
             return index
-    raise ValueError(
-        f"sector {sector!r} is not accepted; use an index 0-5 or a name: {', '.join(SECTOR_NAMES)}"
-    )
+    raise ValueError(f"sector {sector!r} is not accepted; use an index 0-5 or a name: {', '.join(SECTOR_NAMES)}")
 
 
 def check_sectors(sectors: int | str | Iterable[int | str] | None) -> tuple[int, ...]:

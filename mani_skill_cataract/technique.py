@@ -37,6 +37,7 @@ flag                       raised when (default threshold) - clinical reason
 Measurements are exact to the voxel model's resolution: widths carry an allowance of ``WIDTH_ALLOWANCE_VOXELS``
 voxel sizes, the discretisation error of :func:`~mani_skill_cataract.tissue.wound.wound_geometry`'s widths.
 """
+
 from __future__ import annotations
 
 import math
@@ -65,7 +66,9 @@ def _pair(name: str, value: Any) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise ValueError(f"technique rule {name}={value!r} is not accepted; give a (low, high) pair of numbers") from None
+        raise ValueError(
+            f"technique rule {name}={value!r} is not accepted; give a (low, high) pair of numbers"
+        ) from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ValueError(f"technique rule {name}={value!r} is not accepted; need finite low < high")
     return lo, hi
@@ -92,8 +95,15 @@ class TechniqueRules:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"technique rule {name}={v!r} is not accepted; give a finite number >= 0")
+        if self.gross_tear_area_mm2 < self.blunt_tear_area_mm2:
+            raise ValueError(
+                f"technique rule gross_tear_area_mm2={self.gross_tear_area_mm2!r} is not accepted; give at least "
+                f"blunt_tear_area_mm2={self.blunt_tear_area_mm2!r} (a gross tear is also a flagged one)"
+            )
         if not (isinstance(self.max_perforations, int) and self.max_perforations >= 1):
-            raise ValueError(f"technique rule max_perforations={self.max_perforations!r} is not accepted; give an int >= 1")
+            raise ValueError(
+                f"technique rule max_perforations={self.max_perforations!r} is not accepted; give an int >= 1"
+            )
         terminal = (self.terminal_flags,) if isinstance(self.terminal_flags, str) else tuple(self.terminal_flags)
         unknown = [f for f in terminal if f not in TECHNIQUE_FLAGS]
         if unknown:
@@ -149,7 +159,9 @@ class TechniqueRules:
             "tunnel_too_short": opened & (tunnel_length_m < self.tunnel_length_mm[0] * mm),
             "tunnel_too_long": opened & (tunnel_length_m > self.tunnel_length_mm[1] * mm),
             "wound_too_wide": (external_width_m > max_width) | (internal_width_m > max_width),
-            "blade_angle": tip_in_cornea & (perforations == 0) & ((blade_angle_deg < lo_deg) | (blade_angle_deg > hi_deg)),
+            "blade_angle": tip_in_cornea
+            & (perforations == 0)
+            & ((blade_angle_deg < lo_deg) | (blade_angle_deg > hi_deg)),
             "chamber_too_deep": chamber_depth_m > self.max_chamber_depth_mm * mm,
             "multiple_perforations": withdrawn & (perforations > self.max_perforations),
             "blunt_tear": torn_area_m2 > self.blunt_tear_area_mm2 * mm**2,
@@ -160,14 +172,26 @@ class TechniqueRules:
         """The widest an opening may measure (m): the blade, the rules' excess and the voxel measure's allowance."""
         return blade_width_m + self.max_wound_excess_mm * 1e-3 + WIDTH_ALLOWANCE_VOXELS * voxel_size_m
 
-    def wound_within(self, entry_inside_limbus_m, tunnel_length_m, external_width_m, internal_width_m,
-                     blade_width_m: float, voxel_size_m: float):
+    def wound_within(
+        self,
+        entry_inside_limbus_m,
+        tunnel_length_m,
+        external_width_m,
+        internal_width_m,
+        blade_width_m: float,
+        voxel_size_m: float,
+    ):
         """(B,) bool: a finished wound's measures (m) meet the entry band, tunnel and width rules (NaN: not)."""
         mm, band, tunnel = 1e-3, self.entry_band_mm, self.tunnel_length_mm
         max_width = self.max_wound_width_m(blade_width_m, voxel_size_m)
-        return ((entry_inside_limbus_m >= band[0] * mm) & (entry_inside_limbus_m <= band[1] * mm)
-                & (tunnel_length_m >= tunnel[0] * mm) & (tunnel_length_m <= tunnel[1] * mm)
-                & (external_width_m <= max_width) & (internal_width_m <= max_width))
+        return (
+            (entry_inside_limbus_m >= band[0] * mm)
+            & (entry_inside_limbus_m <= band[1] * mm)
+            & (tunnel_length_m >= tunnel[0] * mm)
+            & (tunnel_length_m <= tunnel[1] * mm)
+            & (external_width_m <= max_width)
+            & (internal_width_m <= max_width)
+        )
 
     def gross_tear(self, torn_area_m2):
         """(B,) bool: a tear so large that it ends the episode as a failure (torch or NumPy, as given)."""

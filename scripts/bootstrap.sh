@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up everything mani_skill_cataract needs on a fresh Debian 12/13 (or Ubuntu) machine, then runs a job:
 #   bash scripts/bootstrap.sh demo [args]   render an episode of the scripted keratome approach (video + PNGs)
-#   bash scripts/bootstrap.sh test [args]   run the test suite (pytest args pass through)
+#   bash scripts/bootstrap.sh test [args]   lint (ruff), then run the test suite (pytest args pass through)
 #   bash scripts/bootstrap.sh setup         only set up
 # Idempotent: a second run only checks what is there. MSC_VENV chooses the virtual environment (default .venv);
 # TORCH_INDEX_URL, if set, is the index torch is installed from (say PyTorch's CPU-only index on a laptop).
@@ -77,7 +77,11 @@ job=${1:-demo}
 [ $# -gt 0 ] && shift
 case "$job" in
   demo) exec "$PY" -m mani_skill_cataract.examples.render_episode "$@" ;;
-  test) exec "$PY" -m pytest -q "$@" ;;
+  test)
+    # Lint and format first (configured in pyproject.toml), then the tests.
+    "$VENV/bin/ruff" check . && "$VENV/bin/ruff" format --check . >/dev/null || {
+      echo "bootstrap: ruff found lint or formatting to fix (ruff check --fix . && ruff format .)" >&2; exit 1; }
+    exec "$PY" -m pytest -q "$@" ;;
   setup) echo "bootstrap: ready ($VENV)" ;;
   *) echo "bootstrap: unknown job '$job'; accepted: demo, test, setup" >&2; exit 2 ;;
 esac

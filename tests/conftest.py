@@ -1,4 +1,5 @@
 """Shared test setup: keep generated eye meshes out of the user's cache; one env per distinct kwargs per module."""
+
 from __future__ import annotations
 
 import gymnasium as gym

@@ -1,4 +1,5 @@
 """Helpers the test modules share (a test module imports none of the others)."""
+
 from __future__ import annotations
 
 import math

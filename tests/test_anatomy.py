@@ -1,4 +1,5 @@
 """The parametric eye: dimensions, label function, and the generated meshes agree with each other."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -74,15 +75,27 @@ def test_labels_along_the_optical_axis_follow_the_anatomy():
     lab = tissue_at(g, pts).numpy()
     order = [lab[0]] + [b for a, b in zip(lab[:-1], lab[1:]) if a != b]
     assert [Tissue(v) for v in order] == [
-        Tissue.AIR, Tissue.SCLERA, Tissue.VITREOUS, Tissue.LENS_CAPSULE, Tissue.LENS, Tissue.LENS_CAPSULE,
-        Tissue.AQUEOUS, Tissue.CORNEA_ENDOTHELIUM, Tissue.CORNEA_STROMA, Tissue.CORNEA_BOWMAN,
-        Tissue.CORNEA_EPITHELIUM, Tissue.AIR,
+        Tissue.AIR,
+        Tissue.SCLERA,
+        Tissue.VITREOUS,
+        Tissue.LENS_CAPSULE,
+        Tissue.LENS,
+        Tissue.LENS_CAPSULE,
+        Tissue.AQUEOUS,
+        Tissue.CORNEA_ENDOTHELIUM,
+        Tissue.CORNEA_STROMA,
+        Tissue.CORNEA_BOWMAN,
+        Tissue.CORNEA_EPITHELIUM,
+        Tissue.AIR,
     ]
     dz = float(z[1] - z[0])
     run = lambda t: (lab == t).sum() * dz / MM  # noqa: E731
     assert run(Tissue.LENS) + run(Tissue.LENS_CAPSULE) == pytest.approx(p.lens_thickness_mm, abs=0.002)
     assert run(Tissue.AQUEOUS) == pytest.approx(p.anterior_chamber_depth_mm, abs=0.002)
-    cornea = sum(run(t) for t in (Tissue.CORNEA_EPITHELIUM, Tissue.CORNEA_BOWMAN, Tissue.CORNEA_STROMA, Tissue.CORNEA_ENDOTHELIUM))
+    cornea = sum(
+        run(t)
+        for t in (Tissue.CORNEA_EPITHELIUM, Tissue.CORNEA_BOWMAN, Tissue.CORNEA_STROMA, Tissue.CORNEA_ENDOTHELIUM)
+    )
     assert cornea == pytest.approx(p.cornea_central_thickness_mm, abs=0.002)
     assert run(Tissue.SCLERA) == pytest.approx(p.sclera_thickness_posterior_mm, abs=0.002)
 
@@ -120,7 +133,9 @@ def test_dimensions_measured_on_the_meshes_match_the_parameters(stage):
     p = EyeParams()
     tol = 0.05
     epi, endo = load(stage, "cornea_epithelium"), load(stage, "cornea_endothelium")
-    cornea = trimesh.util.concatenate([load(stage, n) for n in ("cornea_epithelium", "cornea_bowman", "cornea_stroma", "cornea_endothelium")])
+    cornea = trimesh.util.concatenate(
+        [load(stage, n) for n in ("cornea_epithelium", "cornea_bowman", "cornea_stroma", "cornea_endothelium")]
+    )
     # Diameter: where a horizontal line through the cornea's edge enters and leaves the epithelium's solid.
     g = build_geometry(p, dtype=torch.float64)
     r_l = float(g.r_l[0])
@@ -177,7 +192,10 @@ def test_tissue_labels_agree_with_the_high_poly_meshes():
     ]
     pts = np.concatenate([rng.uniform(lo, hi, (n, 3)) for lo, hi, n in boxes])
     labels = tissue_at(g, torch.as_tensor(pts)).numpy()
-    on_top = {Tissue.SCLERA: {Tissue.VEIN, Tissue.ARTERY, Tissue.OPTIC_NERVE}, Tissue.LIMBUS: {Tissue.VEIN, Tissue.ARTERY}}
+    on_top = {
+        Tissue.SCLERA: {Tissue.VEIN, Tissue.ARTERY, Tissue.OPTIC_NERVE},
+        Tissue.LIMBUS: {Tissue.VEIN, Tissue.ARTERY},
+    }
     for part, tissue in TISSUE_PARTS.items():
         if tissue in (Tissue.VEIN, Tissue.ARTERY):
             continue  # too thin for random sampling: checked below

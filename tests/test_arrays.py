@@ -1,4 +1,5 @@
 """The array shim's NumPy side: a view kept per live tensor, and its one-value and one-segment fast paths."""
+
 from __future__ import annotations
 
 import copy
@@ -65,4 +66,6 @@ def test_one_segment_fast_paths_equal_the_general_ones():
                 getattr(NumpyOps, name)(general, idx[: len(v)], v)
             ref = torch.full((1,), start, dtype=torch.float64)
             getattr(arrays.TorchOps, name)(ref, torch.from_numpy(idx[: len(v)]), torch.from_numpy(v))
-            assert np.array_equal(out, general[:1], equal_nan=True) and np.array_equal(out, ref.numpy(), equal_nan=True), (name, v)
+            assert np.array_equal(out, general[:1], equal_nan=True) and np.array_equal(
+                out, ref.numpy(), equal_nan=True
+            ), (name, v)

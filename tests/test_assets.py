@@ -1,4 +1,5 @@
 """The committed assets are exactly what the generator produces, and an installed wheel finds them."""
+
 from __future__ import annotations
 
 import json
@@ -31,15 +32,32 @@ def test_regenerating_the_assets_reproduces_them_byte_for_byte(tmp_path):
 def test_a_regular_wheel_install_finds_the_assets(tmp_path):
     wheel_dir, site, src = tmp_path / "wheel", tmp_path / "site", tmp_path / "src"
     # Build from a copy: setuptools writes build/ and *.egg-info next to the sources.
-    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".git", ".venv", "runs", "build", "*.egg-info", "__pycache__"))
+    shutil.copytree(
+        REPO, src, ignore=shutil.ignore_patterns(".git", ".venv", "runs", "build", "*.egg-info", "__pycache__")
+    )
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(wheel_dir), str(src)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(wheel_dir),
+            str(src),
+        ],
         check=True,
     )
     (wheel,) = wheel_dir.glob("mani_skill_cataract-*.whl")
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)], check=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)], check=True
+    )
     # Every package of the source tree must be in the wheel (setup.cfg lists them by hand).
-    packages = sorted(".".join(f.parent.relative_to(REPO).parts) for f in (REPO / "mani_skill_cataract").rglob("__init__.py"))
+    packages = sorted(
+        ".".join(f.parent.relative_to(REPO).parts) for f in (REPO / "mani_skill_cataract").rglob("__init__.py")
+    )
     probe = (
         "import importlib, json, mani_skill_cataract.paths as p;"
         # Each from the wheel, not from this checkout (an editable install would also serve a package left out).

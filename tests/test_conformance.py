@@ -9,6 +9,7 @@ gymnasium's checker, and record -> replay (``python -m mani_skill_cataract.repla
 Rendering is used only where images are under test; elsewhere ``render_backend="none"`` with state obs keeps
 the file fast. Envs are made once per distinct kwargs (``make_env``) and reset before use.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,6 +23,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from helpers import INTO, start_at_temporal_limbus  # the cut's start and direction
 from mani_skill.trajectory import utils as trajectory_utils
 from mani_skill.utils.geometry.rotation_conversions import (
     matrix_to_axis_angle,
@@ -29,7 +31,6 @@ from mani_skill.utils.geometry.rotation_conversions import (
 )
 from mani_skill.utils.wrappers import CPUGymWrapper, RecordEpisode
 from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-from helpers import INTO, start_at_temporal_limbus  # the cut's start and direction
 
 import mani_skill_cataract  # noqa: F401  (registers the env and the agents)
 from mani_skill_cataract.agents.keratome import CONTROL_MODES
@@ -57,7 +58,11 @@ def _assert_same_tree(a, b, exact=True):
         a, b = torch.as_tensor(a), torch.as_tensor(b)
         assert a.shape == b.shape and a.dtype == b.dtype
         if exact:
-            assert torch.equal(a, b) or (a.is_floating_point() and torch.equal(a.isnan(), b.isnan()) and torch.equal(a.nan_to_num(), b.nan_to_num()))
+            assert torch.equal(a, b) or (
+                a.is_floating_point()
+                and torch.equal(a.isnan(), b.isnan())
+                and torch.equal(a.nan_to_num(), b.nan_to_num())
+            )
         else:
             assert torch.allclose(a.double(), b.double(), atol=1e-6, rtol=0, equal_nan=True)
 
@@ -93,8 +98,11 @@ TEXTURES = {
     "sensor_data": ("Color", "PositionSegmentation"),
 }
 TEXTURE_SPEC = {
-    "rgb": (3, torch.uint8), "depth": (1, torch.int16), "segmentation": (1, torch.int16),
-    "Color": (4, torch.uint8), "PositionSegmentation": (4, torch.int16),
+    "rgb": (3, torch.uint8),
+    "depth": (1, torch.int16),
+    "segmentation": (1, torch.int16),
+    "Color": (4, torch.uint8),
+    "PositionSegmentation": (4, torch.int16),
 }
 
 
@@ -334,7 +342,9 @@ def test_seeded_action_sequence_reproduces_obs_across_auto_resets():
     """
 
     def rollout():
-        env = ManiSkillVectorEnv(gym.make(ENV_ID, **FAST, max_episode_steps=4), auto_reset=True, ignore_terminations=True)
+        env = ManiSkillVectorEnv(
+            gym.make(ENV_ID, **FAST, max_episode_steps=4), auto_reset=True, ignore_terminations=True
+        )
         try:
             obs, _ = env.reset(seed=11)
             env.action_space.seed(11)
@@ -381,7 +391,9 @@ def test_an_action_of_the_wrong_shape_raises_naming_the_shapes(make_env, mode):
         if shape == (1, 3, 4) and mode != "affine":
             continue
         expected = rf"expected \(1, {d}\) or \({d},\)"
-        with pytest.raises(ValueError, match=rf"action of shape \({', '.join(map(str, shape))},?\) .*control_mode='{mode}'.*{expected}"):
+        with pytest.raises(
+            ValueError, match=rf"action of shape \({', '.join(map(str, shape))},?\) .*control_mode='{mode}'.*{expected}"
+        ):
             env.step(np.zeros(shape, dtype=np.float32))
     assert torch.equal(u.agent.robot.get_qpos(), q0)  # rejected before anything moved
     env.step(np.zeros((1, d), dtype=np.float32))
@@ -505,7 +517,9 @@ def test_every_call_returns_new_info_and_obs_tensors(obs_mode):
     storages = []
     for obs, info in calls:
         leaves = dict(_leaves({"obs": obs, "info": info}))
-        storages.append({x.untyped_storage().data_ptr(): k for k, x in leaves.items() if isinstance(x, torch.Tensor) and x.numel()})
+        storages.append(
+            {x.untyped_storage().data_ptr(): k for k, x in leaves.items() if isinstance(x, torch.Tensor) and x.numel()}
+        )
     for i in range(len(calls)):
         for j in range(i + 1, len(calls)):
             shared = [storages[i][p] for p in storages[i].keys() & storages[j].keys()]
@@ -593,10 +607,15 @@ def replays(tmp_path_factory):
     for seed in CUT_SEEDS:
         _record_cut(env, seed)
     env.close()  # flushes the last episode
-    env = RecordEpisode(gym.make(ENV_ID, **MOVES_KWARGS), output_dir=str(folder), trajectory_name="moves", save_video=False)
+    env = RecordEpisode(
+        gym.make(ENV_ID, **MOVES_KWARGS), output_dir=str(folder), trajectory_name="moves", save_video=False
+    )
     _record_moves(env)
     env.close()
-    run = lambda cmd: subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def run(cmd):
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
     in_one = ("env_states",) + CONVERSIONS
     code = "from mani_skill_cataract.replay import main\n" + "".join(f"main({_args(folder, c)!r})\n" for c in in_one)
     procs = {
@@ -707,7 +726,10 @@ def test_replay_converts_control_mode_and_ends_at_the_same_tool_pose(replays, ma
     with h5py.File(folder / "moves.h5") as a, h5py.File(path) as b:
         n_rec, n_conv = a["traj_0/actions"].shape[0], b["traj_0/actions"].shape[0]
         assert n_conv == n_rec  # no step needed clipping (the recording respects the per-step limits)
-        assert b["traj_0/actions"].shape[1] == {"pd_ee_delta_pose": 6, "pd_ee_delta_pos": 3, "pd_joint_delta_pos": 6}[target]
+        assert (
+            b["traj_0/actions"].shape[1]
+            == {"pd_ee_delta_pose": 6, "pd_ee_delta_pos": 3, "pd_joint_delta_pos": 6}[target]
+        )
     p_rec, r_rec = _final_tool_pose(make_env, folder / "moves.h5")
     p, r = _final_tool_pose(make_env, path)
     p_start, _ = _final_tool_pose(make_env, folder / "moves.h5", last=False)

@@ -9,6 +9,7 @@ here the task is exercised end to end. Environments are expensive to make (the f
 loads textures), so every configuration is made once per module through the ``make_env`` fixture and reused;
 tests that need a known state reset it first.
 """
+
 from __future__ import annotations
 
 import os
@@ -24,9 +25,9 @@ from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 import mani_skill_cataract  # noqa: F401  (registers the env and the agents)
 from mani_skill_cataract.anatomy import CORNEA_LAYERS, EyeParams, Tissue
 from mani_skill_cataract.envs.cataract_incision import (
+    STAGE_CONTROL_MODE,
     START_HEIGHT_ABOVE_APEX_M,
     START_RADIUS_M,
-    STAGE_CONTROL_MODE,
 )
 
 ENV_ID = "CataractIncision-v1"
@@ -39,7 +40,9 @@ TOOL_QPOS_ABOVE_CORNEA = (0.003, 0.0, 0.0145, 0.0, 0.4, 0.0)
 
 
 def _eye_ids(env) -> list[int]:
-    return [i for name, i in env.unwrapped.segmentation_ids.items() if not name.startswith("keratome/") and name != "drape"]
+    return [
+        i for name, i in env.unwrapped.segmentation_ids.items() if not name.startswith("keratome/") and name != "drape"
+    ]
 
 
 def _tool_ids(env) -> list[int]:
@@ -74,8 +77,10 @@ def test_state_obs_is_the_flattened_state_dict(make_env):
     tree = make_env(obs_mode="state_dict")
     a, _ = flat.reset(seed=11)
     b, _ = tree.reset(seed=11)
-    parts = [b["agent"]["qpos"], b["agent"]["qvel"]] + [b["extra"][k] for k in (
-        "tcp_pose", "edge_to_eye_distance_m", "tissue_removed", "tissue_stress_m3", "tip_depth_m")]
+    parts = [b["agent"]["qpos"], b["agent"]["qvel"]] + [
+        b["extra"][k]
+        for k in ("tcp_pose", "edge_to_eye_distance_m", "tissue_removed", "tissue_stress_m3", "tip_depth_m")
+    ]
     assert torch.allclose(a, torch.cat(parts, dim=1), atol=1e-7)
     # The extras describe the tool: tcp_pose is the blade tip's pose.
     u = tree.unwrapped
@@ -236,7 +241,11 @@ def test_control_mode_moves_plus_x(make_env, mode):
 @pytest.mark.parametrize("mode", ["pd_ee_delta_pose", "affine"])
 def test_positive_command_turns_the_tool_positively_about_each_world_axis(make_env, mode):
     """Through the task's own sim and controller config: +1 about world axis k turns the tool +2 deg about k."""
-    from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix, matrix_to_axis_angle, quaternion_to_matrix
+    from mani_skill.utils.geometry.rotation_conversions import (
+        axis_angle_to_matrix,
+        matrix_to_axis_angle,
+        quaternion_to_matrix,
+    )
 
     env = make_env(obs_mode="state", control_mode=mode)
     u = env.unwrapped
@@ -293,17 +302,45 @@ def _mentions(*fragments: str) -> str:
     "kwargs, pattern",
     [
         (dict(stage="medium_poly"), _mentions("stage='medium_poly'", "high_poly", "low_poly")),
-        (dict(control_mode="pd_ee_pose"), _mentions("'pd_ee_pose'", *(f"'{m}'" for m in ["pd_joint_pos", "pd_joint_delta_pos", "pd_ee_delta_pos", "pd_ee_delta_pose", "affine"]))),
+        (
+            dict(control_mode="pd_ee_pose"),
+            _mentions(
+                "'pd_ee_pose'",
+                *(
+                    f"'{m}'"
+                    for m in ["pd_joint_pos", "pd_joint_delta_pos", "pd_ee_delta_pos", "pd_ee_delta_pose", "affine"]
+                ),
+            ),
+        ),
         (dict(blade_width_mm=3.0), _mentions("3.0", "2.2", "2.4", "2.75")),
         (dict(render_backend="vulkan"), _mentions("render_backend='vulkan'", "'gpu'", "'cpu'", "'none'")),
-        (dict(eye_params=dict(cornea_radius_mm=7.8)), _mentions("unknown eye parameter", "cornea_radius_mm", "accepted", "cornea_anterior_radius_mm", "vessel_seed")),
+        (
+            dict(eye_params=dict(cornea_radius_mm=7.8)),
+            _mentions(
+                "unknown eye parameter", "cornea_radius_mm", "accepted", "cornea_anterior_radius_mm", "vessel_seed"
+            ),
+        ),
         (dict(eye_params=dict(cornea_diameter_mm=15.0)), _mentions("cornea_diameter_mm=15.0", "[10.7, 12.6]")),
         (dict(eye_params=dict(pupil_diameter_mm=float("nan"))), _mentions("pupil_diameter_mm=nan", "[6.0, 8.0]")),
-        (dict(robot_uids="keratome_2.2mm", blade_width_mm=2.4), _mentions("does not match blade_width_mm", "keratome_2.4mm")),
+        (
+            dict(robot_uids="keratome_2.2mm", blade_width_mm=2.4),
+            _mentions("does not match blade_width_mm", "keratome_2.4mm"),
+        ),
         (dict(robot_uids="panda"), _mentions("robot_uids='panda'", "keratome_2.2mm", "keratome_2.4mm")),
         (dict(render_backend="none", obs_mode="rgb"), _mentions("render_backend='none'", "obs_mode='rgb'", "'state'")),
     ],
-    ids=["stage", "control_mode", "blade_width", "render_backend", "eye_key", "eye_range", "eye_nan", "robot_uids", "not_keratome", "no_render_rgb"],
+    ids=[
+        "stage",
+        "control_mode",
+        "blade_width",
+        "render_backend",
+        "eye_key",
+        "eye_range",
+        "eye_nan",
+        "robot_uids",
+        "not_keratome",
+        "no_render_rgb",
+    ],
 )
 def test_bad_arguments_list_the_accepted(kwargs, pattern):
     with pytest.raises(ValueError, match=pattern):
@@ -406,10 +443,7 @@ def test_randomize_anatomy(random_anatomy_env):
 # --------------------------------------------------------------------------------------------- rendering devices
 def test_missing_vulkan_device_gives_install_hint():
     env = dict(os.environ, VK_ICD_FILENAMES="/nonexistent/icd.json", VK_DRIVER_FILES="/nonexistent/icd.json")
-    code = (
-        "import gymnasium as gym, mani_skill_cataract\n"
-        f"gym.make({ENV_ID!r}, obs_mode='rgb')\n"
-    )
+    code = f"import gymnasium as gym, mani_skill_cataract\ngym.make({ENV_ID!r}, obs_mode='rgb')\n"
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0, proc.stdout + proc.stderr
     assert "mani_skill_cataract.rendering.RenderDeviceError" in proc.stderr, proc.stderr[-2000:]

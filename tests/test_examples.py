@@ -1,4 +1,5 @@
 """The README's main command: the reference surgeon's complete incision rendered in both stages."""
+
 from __future__ import annotations
 
 import numpy as np

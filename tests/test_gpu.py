@@ -1,4 +1,5 @@
 """GPU simulation and rendering (skipped without CUDA; benchmarks/gpu_check.py adds images and throughput)."""
+
 from __future__ import annotations
 
 import gymnasium as gym

@@ -1,4 +1,5 @@
 """Tests of the keratome agent: blade geometry, generated assets, and every control mode's tracking."""
+
 from __future__ import annotations
 
 import math
@@ -7,18 +8,15 @@ import xml.etree.ElementTree as ET
 import gymnasium as gym
 import numpy as np
 import pytest
-
-from mani_skill_cataract.anatomy import EyeParams, build_geometry
 import torch
 import trimesh
-
-import mani_skill_cataract.agents.keratome  # noqa: F401  (registers the agents)
 from mani_skill.agents.registration import REGISTERED_AGENTS
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle, quaternion_to_matrix
 from mani_skill.utils.registration import REGISTERED_ENVS, register_env
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
+import mani_skill_cataract.agents.keratome  # noqa: F401  (registers the agents)
 from mani_skill_cataract.agents.keratome import (
     BLADE_WIDTHS_MM,
     JOINT_NAMES,
@@ -35,6 +33,7 @@ from mani_skill_cataract.agents.keratome.controllers import (
     project_to_rotation,
     tool_pose_from_joints,
 )
+from mani_skill_cataract.anatomy import EyeParams, build_geometry
 from mani_skill_cataract.paths import KERATOME_ASSET_DIR
 
 TEST_ENV_ID = "KeratomeAgentTest-v0"
@@ -211,7 +210,9 @@ def test_urdf_structure(width_mm):
     assert kinds == ["prismatic"] * 3 + ["revolute"] * 3
     axes = [joints[n].find("axis").get("xyz") for n in JOINT_NAMES]
     assert axes == ["1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0"]
-    lims = [(float(joints[n].find("limit").get("lower")), float(joints[n].find("limit").get("upper"))) for n in JOINT_NAMES]
+    lims = [
+        (float(joints[n].find("limit").get("lower")), float(joints[n].find("limit").get("upper"))) for n in JOINT_NAMES
+    ]
     assert lims[:3] == list(zip(WORKSPACE_LOW_M, WORKSPACE_HIGH_M))
     assert lims[4] == (-1.4, 1.4)
     assert not list(root.iter("collision"))  # visual only
@@ -274,7 +275,11 @@ def test_agent_basics(env):
     agent = env.agent
     assert agent.control_mode == "pd_ee_delta_pose"  # the default
     assert set(agent.supported_control_modes) == {
-        "pd_joint_pos", "pd_joint_delta_pos", "pd_ee_delta_pos", "pd_ee_delta_pose", "affine"
+        "pd_joint_pos",
+        "pd_joint_delta_pos",
+        "pd_ee_delta_pos",
+        "pd_ee_delta_pose",
+        "affine",
     }
     assert agent.tcp.name == "blade_tip"
     assert all(bool(link.disable_gravity.all()) for link in agent.robot.links)

@@ -1,4 +1,5 @@
 """Quaternion and rotation-vector helpers against ManiSkill's reference conversions."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,5 +34,7 @@ def test_rotation_vectors_match_the_reference_down_to_tiny_angles():
     q = rotation_vector_to_quaternion(v)
     assert torch.allclose(q, axis_angle_to_quaternion(v), atol=1e-15)
     assert torch.allclose(q.norm(dim=1), torch.ones(300, dtype=torch.float64), atol=1e-15)
-    assert torch.equal(rotation_vector_to_quaternion(torch.zeros(1, 3, dtype=torch.float64)),
-                       torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64))
+    assert torch.equal(
+        rotation_vector_to_quaternion(torch.zeros(1, 3, dtype=torch.float64)),
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64),
+    )

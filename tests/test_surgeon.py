@@ -5,6 +5,7 @@ Every episode is a full run through ``env.step`` until the env ends it (``termin
 the env's own ``info`` (``success``, ``in_target_sector``, ``fail``, ``technique_<flag>``). A 20-seeds-per-sector
 sweep is ``python -m mani_skill_cataract.surgeons.reference``.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,8 +34,18 @@ def _assert_good(env, result):
     info = result["info"]
     checks = incision_checks(env, result)
     failed = [name for name, ok in checks.items() if not bool(ok.all())]
-    measures = {k: [round(float(x), 3) for x in info[k]] for k in ("wound_phi_deg", "entry_inside_limbus_mm",
-                "external_width_mm", "internal_width_mm", "tunnel_length_mm", "chamber_depth_mm", "perforations")}
+    measures = {
+        k: [round(float(x), 3) for x in info[k]]
+        for k in (
+            "wound_phi_deg",
+            "entry_inside_limbus_mm",
+            "external_width_mm",
+            "internal_width_mm",
+            "tunnel_length_mm",
+            "chamber_depth_mm",
+            "perforations",
+        )
+    }
     flags = [k for k, v in info.items() if k.startswith("technique_") and bool(v.any())]
     assert not failed, f"criteria failed: {failed}; flags {flags}; fail {info['fail'].tolist()}; {measures}"
     # The env itself ended the episode, with success (not the time limit).
@@ -80,8 +91,12 @@ def test_params_sector_by_index_or_name_in_a_layout():
     assert SurgeonParams.for_sector("left_1") == SurgeonParams.for_sector(3) == SurgeonParams(sector="Left 1")
     paper = SectorLayout.paper()
     for s in range(6):
-        phi = incision_azimuth(SurgeonParams.for_sector(s, layout=paper), paper, torch.zeros(64, dtype=torch.int64),
-                               np.random.default_rng(s))
+        phi = incision_azimuth(
+            SurgeonParams.for_sector(s, layout=paper),
+            paper,
+            torch.zeros(64, dtype=torch.int64),
+            np.random.default_rng(s),
+        )
         assert bool((paper.sector_of(phi) == s).all())
     with pytest.raises(ValueError):
         SurgeonParams.for_sector(6)

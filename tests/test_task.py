@@ -1,4 +1,5 @@
 """The task's semantics: sectors, technique rules, success and failure, the reward modes, surgeon targets."""
+
 from __future__ import annotations
 
 import math
@@ -10,10 +11,17 @@ import torch
 
 import mani_skill_cataract  # noqa: F401
 from mani_skill_cataract.anatomy import Tissue
-from mani_skill_cataract.envs.cataract_incision import DEFAULT_REWARD
-from mani_skill_cataract.sectors import NO_SECTOR, SECTOR_NAMES, SectorLayout, check_sector, check_sectors, half_of_sector
-from mani_skill_cataract.technique import TECHNIQUE_FLAGS, WIDTH_ALLOWANCE_VOXELS, TechniqueRules
 from mani_skill_cataract.arrays import NumpyOps, TorchOps
+from mani_skill_cataract.envs.cataract_incision import DEFAULT_REWARD
+from mani_skill_cataract.sectors import (
+    NO_SECTOR,
+    SECTOR_NAMES,
+    SectorLayout,
+    check_sector,
+    check_sectors,
+    half_of_sector,
+)
+from mani_skill_cataract.technique import TECHNIQUE_FLAGS, WIDTH_ALLOWANCE_VOXELS, TechniqueRules
 
 
 # ------------------------------------------------------------------------------------------------ sectors
@@ -23,8 +31,23 @@ def _sector(layout: SectorLayout, deg: float) -> int:
 
 @pytest.mark.parametrize(
     "deg, expected",
-    [(30.001, 0), (89.999, 0), (-29.999, 1), (29.999, 1), (-89.999, 2), (-30.001, 2), (90.001, 3), (149.999, 3),
-     (150.001, 4), (209.999, 4), (-150.001, 4), (210.001, 5), (-90.001, 5), (269.999, 5), (390.0 + 0.001, 0)],
+    [
+        (30.001, 0),
+        (89.999, 0),
+        (-29.999, 1),
+        (29.999, 1),
+        (-89.999, 2),
+        (-30.001, 2),
+        (90.001, 3),
+        (149.999, 3),
+        (150.001, 4),
+        (209.999, 4),
+        (-150.001, 4),
+        (210.001, 5),
+        (-90.001, 5),
+        (269.999, 5),
+        (390.0 + 0.001, 0),
+    ],
 )
 def test_symmetric_sectors_follow_the_brief(deg, expected):
     assert _sector(SectorLayout(), deg) == expected
@@ -68,12 +91,20 @@ def test_sector_names_and_bad_sectors():
 def _measurements(**changes):
     """A clean incision's measurements (one env), with some changed."""
     m = dict(
-        entry_inside_limbus_m=torch.tensor([0.5e-3]), limbus_cut=torch.tensor([0]), opened=torch.tensor([True]),
+        entry_inside_limbus_m=torch.tensor([0.5e-3]),
+        limbus_cut=torch.tensor([0]),
+        opened=torch.tensor([True]),
         withdrawn=torch.tensor([True]),
-        tunnel_length_m=torch.tensor([1.9e-3]), external_width_m=torch.tensor([2.8e-3]),
-        internal_width_m=torch.tensor([2.5e-3]), blade_width_m=2.75e-3, voxel_size_m=0.05e-3,
-        blade_angle_deg=torch.tensor([25.0]), tip_in_cornea=torch.tensor([True]),
-        perforations=torch.tensor([1]), chamber_depth_m=torch.tensor([0.5e-3]), torn_area_m2=torch.tensor([0.2e-6]),
+        tunnel_length_m=torch.tensor([1.9e-3]),
+        external_width_m=torch.tensor([2.8e-3]),
+        internal_width_m=torch.tensor([2.5e-3]),
+        blade_width_m=2.75e-3,
+        voxel_size_m=0.05e-3,
+        blade_angle_deg=torch.tensor([25.0]),
+        tip_in_cornea=torch.tensor([True]),
+        perforations=torch.tensor([1]),
+        chamber_depth_m=torch.tensor([0.5e-3]),
+        torn_area_m2=torch.tensor([0.2e-6]),
     )
     m.update({k: v if k in ("blade_width_m", "voxel_size_m") else torch.tensor([v]) for k, v in changes.items()})
     return m
@@ -111,7 +142,9 @@ def test_rules_wait_for_their_moment():
     assert not rules.violations(**_measurements(blade_angle_deg=5.0, perforations=1)).any()
     assert not rules.violations(**_measurements(blade_angle_deg=5.0, perforations=0, tip_in_cornea=False)).any()
     nan = float("nan")
-    assert not rules.violations(**_measurements(entry_inside_limbus_m=nan, tunnel_length_m=nan, external_width_m=nan)).any()
+    assert not rules.violations(
+        **_measurements(entry_inside_limbus_m=nan, tunnel_length_m=nan, external_width_m=nan)
+    ).any()
 
 
 def test_bad_rules_are_refused_with_the_accepted_values():
@@ -212,7 +245,10 @@ def test_an_info_kept_does_not_change_as_the_env_steps_on():
 def test_the_task_gives_the_same_rewards_and_info_on_numpy_and_on_torch():
     """On the CPU the per-step bookkeeping (info, reward, state summary, rules, the wound's measures) runs on NumPy
     views of the state, on CUDA on torch: driven alike, both give the same."""
-    envs = [make("high_poly", reward_technique_penalty=3.0, technique_rules=dict(max_chamber_depth_mm=0.3)) for _ in range(2)]
+    envs = [
+        make("high_poly", reward_technique_penalty=3.0, technique_rules=dict(max_chamber_depth_mm=0.3))
+        for _ in range(2)
+    ]
     envs[1].unwrapped._use_task_ops(TorchOps)
     runs = [straight_cut(env, tilt_up_deg=5.0, withdraw=False) for env in envs]
     assert len(runs[0]) == len(runs[1]) > 10 and runs[0][-1][1]  # ends on a terminal flag
@@ -223,7 +259,11 @@ def test_the_task_gives_the_same_rewards_and_info_on_numpy_and_on_torch():
         for key, value in info_np.items():
             other = info_torch[key]
             assert value.dtype == other.dtype and value.shape == other.shape, key
-            same = torch.allclose(value, other, rtol=1e-6, atol=1e-6) if value.is_floating_point() else torch.equal(value, other)
+            same = (
+                torch.allclose(value, other, rtol=1e-6, atol=1e-6)
+                if value.is_floating_point()
+                else torch.equal(value, other)
+            )
             assert same, key
     assert any(bool(info["technique_blade_angle"][0]) for _, _, info in runs[0])
     obs = [env.unwrapped.get_obs() for env in envs]
@@ -263,6 +303,10 @@ def test_a_tear_is_flagged_past_a_clinical_size_and_fails_only_when_gross():
     assert "blunt_tear" not in rules.terminal_flags
     with pytest.raises(ValueError, match=r"gross_tear_area_mm2=-1 is not accepted; give a finite number >= 0"):
         TechniqueRules(gross_tear_area_mm2=-1)
+    with pytest.raises(
+        ValueError, match=r"gross_tear_area_mm2=0.1 is not accepted; give at least blunt_tear_area_mm2=0.25"
+    ):
+        TechniqueRules(gross_tear_area_mm2=0.1)
 
 
 def test_terminal_flag_fails_the_episode():
@@ -314,8 +358,16 @@ def test_wound_measures_and_flags_survive_a_state_restore():
     env.reset(seed=1)
     env.unwrapped.set_state_dict(saved)
     restored = env.unwrapped.evaluate()
-    for key in ("tunnel_length_mm", "external_width_mm", "internal_width_mm", "chamber_depth_mm", "perforations",
-                "incision_opened", "sector", *[f"technique_{f}" for f in TECHNIQUE_FLAGS]):
+    for key in (
+        "tunnel_length_mm",
+        "external_width_mm",
+        "internal_width_mm",
+        "chamber_depth_mm",
+        "perforations",
+        "incision_opened",
+        "sector",
+        *[f"technique_{f}" for f in TECHNIQUE_FLAGS],
+    ):
         torch.testing.assert_close(restored[key], info[key], equal_nan=True, msg=key)
 
 

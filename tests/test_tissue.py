@@ -1,4 +1,5 @@
 """The voxel tissue model: grid storage and lookup, sharp-edge cutting, elastic blunt contact and tearing."""
+
 from __future__ import annotations
 
 import copy
@@ -11,9 +12,9 @@ from mani_skill.utils.geometry.rotation_conversions import quaternion_multiply
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
+from mani_skill_cataract.arrays import BACKENDS, resolve_backend
 from mani_skill_cataract.rotations import rotation_vector_to_quaternion
 from mani_skill_cataract.tissue.grid import OPEN_ABOVE, OPEN_BELOW, STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
-from mani_skill_cataract.arrays import BACKENDS, resolve_backend
 from mani_skill_cataract.tissue.model import ELASTIC_LIMIT_M, TissueModel
 
 MM = 1e-3
@@ -59,7 +60,9 @@ def test_voxel_size_is_validated_with_the_accepted_range():
     for bad in (0.0, -1e-4, float("nan"), 1e-3, "fine"):
         with pytest.raises(ValueError, match=r"voxel_size_m=.* is not accepted; use a size in \[5e-06, 0\.0002\] m"):
             check_voxel_size(bad)
-    with pytest.raises(ValueError, match=r"too fine: .* MB per environment, over the 64 MB bound; use voxel_size_m >= "):
+    with pytest.raises(
+        ValueError, match=r"too fine: .* MB per environment, over the 64 MB bound; use voxel_size_m >= "
+    ):
         VoxelGrid.for_eye(EyeParams(), 0.005e-3)
 
 
@@ -88,8 +91,17 @@ def test_eye_grid_labels_match_the_label_function(eye_grid):
     assert torch.equal(eye_grid.lookup(centres), ids)
     assert torch.equal(eye_grid.labels(ids), tissue_at(g, centres))
     stored = set(eye_grid.run_label.unique().tolist())
-    for t in (Tissue.CORNEA_EPITHELIUM, Tissue.CORNEA_STROMA, Tissue.CORNEA_ENDOTHELIUM, Tissue.LIMBUS,
-              Tissue.SCLERA, Tissue.IRIS, Tissue.LENS, Tissue.VEIN, Tissue.ARTERY):
+    for t in (
+        Tissue.CORNEA_EPITHELIUM,
+        Tissue.CORNEA_STROMA,
+        Tissue.CORNEA_ENDOTHELIUM,
+        Tissue.LIMBUS,
+        Tissue.SCLERA,
+        Tissue.IRIS,
+        Tissue.LENS,
+        Tissue.VEIN,
+        Tissue.ARTERY,
+    ):
         assert int(t) in stored, t.name
     assert not stored & {int(Tissue.AIR), int(Tissue.AQUEOUS), int(Tissue.VITREOUS)}
 
@@ -108,7 +120,9 @@ def test_eye_grid_holds_every_solid_voxel_of_the_front_of_the_eye(eye_grid):
     h = eye_grid.voxel_size_m
     centres = eye_grid.origin_m + (torch.floor((pts - eye_grid.origin_m) / h) + 0.5) * h
     labels = tissue_at(g, centres)
-    solid = ~torch.isin(labels, torch.tensor([int(Tissue.AIR), int(Tissue.AQUEOUS), int(Tissue.VITREOUS)], dtype=torch.uint8))
+    solid = ~torch.isin(
+        labels, torch.tensor([int(Tissue.AIR), int(Tissue.AQUEOUS), int(Tissue.VITREOUS)], dtype=torch.uint8)
+    )
     assert torch.equal(centres_ids >= 0, solid)
 
 
@@ -117,7 +131,11 @@ def test_run_open_never_joins_runs_across_columns():
     # two tissues, one on the other (touching).
     keys, lengths = torch.tensor([0, 2, 4, 5]), torch.tensor([2, 1, 1, 1], dtype=torch.int32)
     grid = VoxelGrid(
-        0.1e-3, torch.zeros(3, dtype=torch.float64), (1, 3, 2), keys, lengths,
+        0.1e-3,
+        torch.zeros(3, dtype=torch.float64),
+        (1, 3, 2),
+        keys,
+        lengths,
         torch.tensor([int(Tissue.CORNEA_STROMA)] * 3 + [int(Tissue.CORNEA_EPITHELIUM)], dtype=torch.uint8),
         torch.cumsum(lengths.to(torch.int64), 0) - lengths.to(torch.int64),
     )
@@ -185,8 +203,14 @@ def test_a_blade_pressed_face_first_cuts_nothing_and_tears_past_the_elastic_limi
         model.step(pose(2.5 * MM, 0, z), pose(2.5 * MM, 0, z - 0.01 * MM))
         z -= 0.01 * MM
         depth = 0.5 * MM - z
-        history.append((depth, model.indentation_m[0, Tissue.CORNEA_STROMA].item(), int(model.step_torn.sum()),
-                        model.stress_m3[0, Tissue.CORNEA_STROMA].item()))
+        history.append(
+            (
+                depth,
+                model.indentation_m[0, Tissue.CORNEA_STROMA].item(),
+                int(model.step_torn.sum()),
+                model.stress_m3[0, Tissue.CORNEA_STROMA].item(),
+            )
+        )
     assert int(model.cut_count.sum()) == 0
     for depth, indentation, torn, stress in history:
         if depth < limit - h:  # elastic: deformed, nothing removed, the load as deep as the blade
@@ -226,7 +250,9 @@ def test_a_blade_off_its_slit_by_a_tremor_deforms_the_tissue_and_tears_it_only_f
 
 def test_bad_elastic_limits_are_refused_with_what_is_accepted():
     grid = slab_grid(0.1 * MM)
-    with pytest.raises(ValueError, match=r"elastic_limit_m key 'BONE' is not a tissue; accepted: \['CORNEA_EPITHELIUM'"):
+    with pytest.raises(
+        ValueError, match=r"elastic_limit_m key 'BONE' is not a tissue; accepted: \['CORNEA_EPITHELIUM'"
+    ):
         TissueModel(grid, BLADE, 1, elastic_limit_m={"BONE": 1e-4})
     with pytest.raises(ValueError, match=r"elastic_limit_m\[CORNEA_STROMA\]=-1.0 is not accepted; give an indentation"):
         TissueModel(grid, BLADE, 1, elastic_limit_m={"CORNEA_STROMA": -1.0})
@@ -254,7 +280,6 @@ def test_reset_clears_only_the_given_environments():
     assert int(model.cut_count[0].sum()) > 0 and torch.equal(model.removed[0], model.removed[2])
 
 
-
 def _random_walk(steps: int, seed: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Pose pairs of 2 envs wandering into the slab: forward, sideways, up and down, turning up to 3 degrees a
     step; the second env also descends face first, so it presses and tears."""
@@ -264,7 +289,12 @@ def _random_walk(steps: int, seed: int) -> list[tuple[torch.Tensor, torch.Tensor
     q = torch.tensor([IDENTITY, IDENTITY], dtype=torch.float64)
     out = []
     for _ in range(steps):
-        dp = torch.stack([0.1 + 0.1 * u(2), 0.05 * u(2), torch.tensor([0.03, -0.06], dtype=torch.float64) + 0.02 * u(2)], 1) * MM
+        dp = (
+            torch.stack(
+                [0.1 + 0.1 * u(2), 0.05 * u(2), torch.tensor([0.03, -0.06], dtype=torch.float64) + 0.02 * u(2)], 1
+            )
+            * MM
+        )
         turn = rotation_vector_to_quaternion(math.radians(3.0) / math.sqrt(3) * u(2, 3))
         before = torch.cat([p, q], 1)
         p, q = p + dp, quaternion_multiply(turn, q)
@@ -291,13 +321,16 @@ def test_the_compiled_numpy_and_torch_steps_cut_and_tear_the_same_voxels():
             for count in ("cut_count", "torn_count", "step_cut", "step_torn"):
                 assert torch.equal(getattr(m, count), getattr(reference, count)), (name, count)
             assert torch.allclose(m.stress_m3, reference.stress_m3, rtol=1e-12, atol=0), name
+            assert torch.equal(m.indentation_m, reference.indentation_m), name
             assert all(torch.equal(x, y) for x, y in zip(m.step_removed(), reference.step_removed())), name
             arrays = m.step_removed_arrays()  # what the env reads: the step's own kind of array, the same pairs
             assert all(isinstance(x, np.ndarray if m.ops.name == "numpy" else torch.Tensor) for x in arrays), name
             assert all(np.array_equal(np.asarray(x), y.numpy()) for x, y in zip(arrays, m.step_removed())), name
         if after is far:
             assert not reference.step_cut.any() and not reference.step_removed()[0].numel()
-    assert int(reference.cut_count[0].sum()) > 100 and int(reference.torn_count[1].sum()) > 0  # the walk did cut, and tear
+    assert (
+        int(reference.cut_count[0].sum()) > 100 and int(reference.torn_count[1].sum()) > 0
+    )  # the walk did cut, and tear
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -315,7 +348,9 @@ def test_an_envs_cut_does_not_depend_on_the_other_envs_of_its_batch(backend):
         alone.step(before[:1], after[:1])
         batched.step(before, torch.cat([after[:1], fast]))
         assert torch.equal(batched.removed[:1], alone.removed)
-        assert torch.equal(batched.cut_count[:1], alone.cut_count) and torch.equal(batched.torn_count[:1], alone.torn_count)
+        assert torch.equal(batched.cut_count[:1], alone.cut_count) and torch.equal(
+            batched.torn_count[:1], alone.torn_count
+        )
     assert int(alone.cut_count.sum()) > 100 and int(batched.cut_count[1].sum()) > 0
 
 
@@ -351,17 +386,25 @@ def test_the_model_saves_and_restores_its_own_state_exactly():
         model.step(before, after)
     assert not torch.equal(model.removed, saved["removed"].view(torch.int32))
     model.load_state_dict({k: v.to(torch.float32) for k, v in saved.items()})
-    assert torch.equal(model.removed.view(torch.int16), saved["removed"]) and torch.equal(model.torn_count, saved["torn"])
+    assert torch.equal(model.removed.view(torch.int16), saved["removed"]) and torch.equal(
+        model.torn_count, saved["torn"]
+    )
     assert not model.stress_m3.any() and not model.step_cut.any()
     fresh = TissueModel(grid, BLADE, 2)
-    fresh.load_state_dict({k: v[1] for k, v in saved.items()}, torch.tensor([0]))  # env 1's state, unbatched, into env 0
+    fresh.load_state_dict(
+        {k: v[1] for k, v in saved.items()}, torch.tensor([0])
+    )  # env 1's state, unbatched, into env 0
     assert torch.equal(fresh.removed[0], model.removed[1]) and not fresh.removed[1].any()
 
 
 def test_a_wrong_backend_is_refused_with_the_accepted_ones():
-    with pytest.raises(ValueError, match=r"backend='cupy' is not accepted; use one of \('numba', 'numpy', 'torch'\) or None"):
+    with pytest.raises(
+        ValueError, match=r"backend='cupy' is not accepted; use one of \('numba', 'numpy', 'torch'\) or None"
+    ):
         TissueModel(slab_grid(0.1 * MM), BLADE, 1, backend="cupy")
     for backend in ("numba", "numpy"):  # CPU steps (the check needs no CUDA device)
-        with pytest.raises(ValueError, match=rf"backend='{backend}' needs tensors on the CPU, not on cuda:0; use backend='torch'"):
+        with pytest.raises(
+            ValueError, match=rf"backend='{backend}' needs tensors on the CPU, not on cuda:0; use backend='torch'"
+        ):
             resolve_backend(torch.device("cuda:0"), backend)
     assert resolve_backend(torch.device("cuda:0")) == "torch"

@@ -2,16 +2,16 @@
 
 Record -> replay of a cut (``--use-env-states`` reproduces the tissue state) is in ``test_conformance.py``.
 """
-from __future__ import annotations
 
+from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import INTO, start_at_temporal_limbus
 
 import mani_skill_cataract  # noqa: F401
-from helpers import INTO, start_at_temporal_limbus
 from mani_skill_cataract.anatomy import Tissue
 
 ENV_ID = "CataractIncision-v1"

@@ -3,6 +3,7 @@
 Integers, flags and the tissue's removed voxels must match exactly; floats to 1e-5 (relative) and 1e-7 m (absolute),
 which leaves the last bits of a different CPU's compiled code room and catches any change of behaviour.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -7,6 +7,7 @@ surface at the path's origin ``top`` and each height z at a distance ``(0.5 mm -
 The openings' centres are their removed voxels' centroids, at the layers' mid-depths (0.475 and 0.025 mm), so
 the tunnel between them is ``0.45 mm / sin(a)`` long.
 """
+
 from __future__ import annotations
 
 import math
@@ -26,8 +27,14 @@ H = 0.05 * MM
 BLADE = BladeGeometry.from_width_mm(2.75)
 TOP, BOTTOM = 0.5 * MM, 0.0
 EPI_MID, ENDO_MID = 0.475 * MM, 0.025 * MM
-KEYS = ("external_center_m", "external_width_m", "internal_center_m", "internal_width_m",
-        "internal_perforations", "tunnel_length_m")
+KEYS = (
+    "external_center_m",
+    "external_width_m",
+    "internal_center_m",
+    "internal_width_m",
+    "internal_perforations",
+    "tunnel_length_m",
+)
 
 
 @pytest.fixture(scope="module")
@@ -54,13 +61,19 @@ def grid() -> VoxelGrid:
 def quat_mul(a, b):
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return [w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2]
+    return [
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ]
 
 
 def blade_quat(pitch: float, yaw: float = 0.0):
     """Yaw about the world z, then pitch about the blade's own y (positive pitch tilts its +x toward -z)."""
-    return quat_mul([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)], [math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
+    return quat_mul(
+        [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)], [math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0]
+    )
 
 
 def direction(pitch: float, yaw: float = 0.0) -> np.ndarray:
@@ -108,7 +121,9 @@ def test_before_any_cut_there_is_no_wound(grid):
     assert w["internal_perforations"].dtype == torch.int64 and w["internal_perforations"].tolist() == [0, 0]
 
 
-@pytest.mark.parametrize("pitch_deg, yaw_deg, dy_mm", [(25.0, 0.0, 0.0), (40.0, 0.0, 0.025), (25.0, 30.0, 0.0), (30.0, 45.0, 0.0125)])
+@pytest.mark.parametrize(
+    "pitch_deg, yaw_deg, dy_mm", [(25.0, 0.0, 0.0), (40.0, 0.0, 0.025), (25.0, 30.0, 0.0), (30.0, 45.0, 0.0125)]
+)
 def test_a_tunnel_through_the_cornea(grid, pitch_deg, yaw_deg, dy_mm):
     """Shoulders past the bottom: both openings are as wide as the blade, one perforation, tunnel 0.45 mm / sin(a).
 
@@ -118,7 +133,9 @@ def test_a_tunnel_through_the_cornea(grid, pitch_deg, yaw_deg, dy_mm):
     model = TissueModel(grid, BLADE, 1)
     drive(model, path(a, through(a), top=top, yaw=yaw))
     w = wound_geometry(model)
-    assert int(model.cut_count[0, Tissue.CORNEA_EPITHELIUM]) > 0 and int(model.cut_count[0, Tissue.CORNEA_ENDOTHELIUM]) > 0
+    assert (
+        int(model.cut_count[0, Tissue.CORNEA_EPITHELIUM]) > 0 and int(model.cut_count[0, Tissue.CORNEA_ENDOTHELIUM]) > 0
+    )
     for side in ("external", "internal"):
         # Partly cut voxels count as removed: 1 voxel over the blade along a grid axis, up to ~2.1 voxels oblique.
         excess = float(w[f"{side}_width_m"][0]) - BLADE.width_m
@@ -169,8 +186,12 @@ def test_each_environment_gets_its_own_wound(grid):
     for b in (0, 1):
         expected = (EPI_MID - ENDO_MID) / math.sin(pitches[b])
         assert float(w["tunnel_length_m"][b]) == pytest.approx(expected, abs=2 * H), b
-        np.testing.assert_allclose(w["external_center_m"][b].numpy(), crossing(pitches[b], EPI_MID, top=tops[b]), atol=2 * H)
-        np.testing.assert_allclose(w["internal_center_m"][b].numpy(), crossing(pitches[b], ENDO_MID, top=tops[b]), atol=2 * H)
+        np.testing.assert_allclose(
+            w["external_center_m"][b].numpy(), crossing(pitches[b], EPI_MID, top=tops[b]), atol=2 * H
+        )
+        np.testing.assert_allclose(
+            w["internal_center_m"][b].numpy(), crossing(pitches[b], ENDO_MID, top=tops[b]), atol=2 * H
+        )
         assert 0.5 * H <= float(w["internal_width_m"][b]) - BLADE.width_m <= 2.5 * H
     assert float(w["tunnel_length_m"][0]) - float(w["tunnel_length_m"][1]) > 0.3 * MM
     assert w["internal_perforations"].tolist() == [1, 1, 0]

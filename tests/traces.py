@@ -8,6 +8,7 @@ per step, the reward, the obs, every info entry and the env state; the tissue's 
 (their full words would take tens of MB). ``tests/test_traces.py`` runs every case again and compares.
 Re-record only when behaviour is meant to change, and say so in the commit.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -19,7 +20,13 @@ import numpy as np
 import torch
 
 import mani_skill_cataract  # noqa: F401  (registers the env)
-from mani_skill_cataract.surgeons.reference import BAD_INCISIONS, CONTROL_MODE, DEFAULT_MAX_STEPS, ReferenceSurgeon, SurgeonParams
+from mani_skill_cataract.surgeons.reference import (
+    BAD_INCISIONS,
+    CONTROL_MODE,
+    DEFAULT_MAX_STEPS,
+    ReferenceSurgeon,
+    SurgeonParams,
+)
 
 TRACE_DIR = Path(__file__).parent / "data" / "traces"
 SEED = 3
@@ -49,8 +56,14 @@ def _flat_state(state: dict, prefix: str = "") -> dict[str, np.ndarray]:
 def record(case: str) -> dict[str, np.ndarray]:
     """One case's episode as arrays stacked over its steps (the reset first)."""
     spec = CASES[case]
-    env = gym.make("CataractIncision-v1", stage=spec["stage"], obs_mode="state", render_backend="none",
-                   control_mode=CONTROL_MODE, target_sector=1)
+    env = gym.make(
+        "CataractIncision-v1",
+        stage=spec["stage"],
+        obs_mode="state",
+        render_backend="none",
+        control_mode=CONTROL_MODE,
+        target_sector=1,
+    )
     u = env.unwrapped
     obs, info = env.reset(seed=SEED)
     rows = [dict(reward=np.zeros(1, np.float32), obs=obs, info=info, state=_flat_state(u.get_state_dict()))]
@@ -78,7 +91,7 @@ def record(case: str) -> dict[str, np.ndarray]:
 
 def main() -> None:
     TRACE_DIR.mkdir(parents=True, exist_ok=True)
-    for case in (sys.argv[1:] or CASES):
+    for case in sys.argv[1:] or CASES:
         trace = record(case)
         path = TRACE_DIR / f"{case}.npz"
         tmp = path.with_name(path.stem + ".tmp.npz")

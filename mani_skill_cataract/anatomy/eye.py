@@ -1,4 +1,5 @@
 """The eye of a running environment: its dimensions, derived geometry, and queries on world points."""
+
 from __future__ import annotations
 
 from functools import cached_property
@@ -8,9 +9,9 @@ from typing import Sequence
 import torch
 
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
+from mani_skill_cataract.anatomy.labels import tissue_at
 from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
-from mani_skill_cataract.anatomy.labels import tissue_at
 from mani_skill_cataract.arrays import NumpyOps, ops_of
 from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir, cache_key, cached_folder
 
@@ -121,4 +122,6 @@ def mesh_dir(params: EyeParams, stage: str, cache_root: Path | None = None) -> P
         return EYE_ASSET_DIR / stage
     out = (cache_root or cache_dir()) / "eyes" / stage / cache_key(params=params.to_dict())
     drawn = set(RENDER_MESH.values()) | {"render/cornea_glass"}  # what the env loads; tissue solids stay out
-    return cached_folder(out, lambda tmp: write_meshes({k: m for k, m in build_meshes(params, stage).items() if k in drawn}, tmp))
+    return cached_folder(
+        out, lambda tmp: write_meshes({k: m for k, m in build_meshes(params, stage).items() if k in drawn}, tmp)
+    )

@@ -25,6 +25,7 @@ Construction, in the (r, z) half plane (r = distance from the optical axis):
   nasally (toward -x);
 - vessels: tubes on the scleral surface (limbal arcade, episcleral arteries and veins) from a seeded layout.
 """
+
 from __future__ import annotations
 
 import math
@@ -61,7 +62,9 @@ def vessel_layout(seed: int) -> dict[str, np.ndarray]:
     """
     rng = np.random.default_rng(seed)
     arcade_phi = np.linspace(0.0, 2 * np.pi, ARCADE_SEGMENTS + 1)
-    arcade_wiggle = 0.08 * np.sin(arcade_phi * 9 + rng.uniform(0, 2 * np.pi)) + 0.04 * np.sin(arcade_phi * 23 + rng.uniform(0, 2 * np.pi))
+    arcade_wiggle = 0.08 * np.sin(arcade_phi * 9 + rng.uniform(0, 2 * np.pi)) + 0.04 * np.sin(
+        arcade_phi * 23 + rng.uniform(0, 2 * np.pi)
+    )
     n = N_ARTERIES + N_VEINS
     phi0 = (np.arange(n) + rng.uniform(-0.35, 0.35, n)) * (2 * np.pi / n)
     walk = np.cumsum(rng.normal(0.0, math.radians(2.5), (n, SEGMENTS_PER_VESSEL)), axis=1)
@@ -243,7 +246,9 @@ def _solve_lens_posterior_radius(T, R_a, r_e):
     sag_a = R_a - math.sqrt(R_a**2 - r_e**2)
     sag_p = T - sag_a
     if sag_p <= 0 or sag_p >= r_e:
-        raise ValueError(f"lens thickness {T * 1e3:.2f} mm and diameter {2 * r_e * 1e3:.2f} mm give no posterior lens surface")
+        raise ValueError(
+            f"lens thickness {T * 1e3:.2f} mm and diameter {2 * r_e * 1e3:.2f} mm give no posterior lens surface"
+        )
     return (r_e**2 + sag_p**2) / (2 * sag_p), sag_a
 
 
@@ -269,7 +274,9 @@ def build_geometry(
         elif f.name == "seg_is_vein":
             out[f.name] = torch.as_tensor(np.stack(vals), dtype=torch.bool, device=device)
         else:
-            out[f.name] = torch.as_tensor(np.stack(vals) if isinstance(vals[0], np.ndarray) else np.array(vals), dtype=dtype, device=device)
+            out[f.name] = torch.as_tensor(
+                np.stack(vals) if isinstance(vals[0], np.ndarray) else np.array(vals), dtype=dtype, device=device
+            )
     geo = EyeGeometry(**out)
     _finish_floor_heights(geo, plist)
     return geo
@@ -311,25 +318,51 @@ def _derive_one(p: EyeParams) -> dict:
     z_ib = z_la - R_la + math.sqrt(R_la**2 - r_pupil**2)  # the pupil margin rests on the lens
 
     off = math.radians(p.optic_nerve_offset_deg)
-    nerve_dir = np.array([math.sin(off) * math.cos(OPTIC_NERVE_AZIMUTH), math.sin(off) * math.sin(OPTIC_NERVE_AZIMUTH), -math.cos(off)])
+    nerve_dir = np.array(
+        [math.sin(off) * math.cos(OPTIC_NERVE_AZIMUTH), math.sin(off) * math.sin(OPTIC_NERVE_AZIMUTH), -math.cos(off)]
+    )
 
     layout = vessel_layout(p.vessel_seed)
     paths, seg_a, seg_b, seg_r, seg_v = _vessel_segments(layout, R_g, r_l, alpha_lw)
 
     return dict(
-        R_g=R_g, r_l=r_l, w_l=w_l, R_a=R_a, z_ca=z_ca, t_c=t_c,
+        R_g=R_g,
+        r_l=r_l,
+        w_l=w_l,
+        R_a=R_a,
+        z_ca=z_ca,
+        t_c=t_c,
         t_p=p.cornea_peripheral_thickness_mm * MM,
-        t_epi=p.epithelium_thickness_mm * MM, t_bow=p.bowman_thickness_mm * MM,
+        t_epi=p.epithelium_thickness_mm * MM,
+        t_bow=p.bowman_thickness_mm * MM,
         t_des=p.descemet_endothelium_thickness_mm * MM,
-        ts_lim=p.sclera_thickness_limbus_mm * MM, ts_eq=p.sclera_thickness_equator_mm * MM,
-        ts_post=p.sclera_thickness_posterior_mm * MM, alpha_lw=alpha_lw,
-        z_lim0=0.0, z_lim1=0.0,  # filled in by _finish_floor_heights (needs the profile solvers)
-        z_ib=z_ib, iris_slope=0.0, t_iris=p.iris_thickness_mm * MM, r_pupil=r_pupil, r_iris=p.iris_diameter_mm / 2 * MM,
-        z_la=z_la, R_la=R_la, z_lp=z_la - T, R_lp=R_lp, r_le=r_le, z_le=z_la - sag_la,
+        ts_lim=p.sclera_thickness_limbus_mm * MM,
+        ts_eq=p.sclera_thickness_equator_mm * MM,
+        ts_post=p.sclera_thickness_posterior_mm * MM,
+        alpha_lw=alpha_lw,
+        z_lim0=0.0,
+        z_lim1=0.0,  # filled in by _finish_floor_heights (needs the profile solvers)
+        z_ib=z_ib,
+        iris_slope=0.0,
+        t_iris=p.iris_thickness_mm * MM,
+        r_pupil=r_pupil,
+        r_iris=p.iris_diameter_mm / 2 * MM,
+        z_la=z_la,
+        R_la=R_la,
+        z_lp=z_la - T,
+        R_lp=R_lp,
+        r_le=r_le,
+        z_le=z_la - sag_la,
         t_cap=p.lens_capsule_thickness_mm * MM,
-        nerve_dir=nerve_dir, nerve_r=p.optic_nerve_diameter_mm / 2 * MM, nerve_s0=0.0,
+        nerve_dir=nerve_dir,
+        nerve_r=p.optic_nerve_diameter_mm / 2 * MM,
+        nerve_s0=0.0,
         nerve_s1=R_g + OPTIC_NERVE_LENGTH_MM * MM,
-        seg_a=seg_a, seg_b=seg_b, seg_radius=seg_r, seg_is_vein=seg_v, vessel_paths=paths,
+        seg_a=seg_a,
+        seg_b=seg_b,
+        seg_radius=seg_r,
+        seg_is_vein=seg_v,
+        vessel_paths=paths,
     )
 
 
@@ -372,8 +405,12 @@ def _vessel_segments(layout, R_g, r_l, alpha_lw):
     for phis, reach, vein in zip(layout["phi"], layout["reach"], layout["is_vein"]):
         radius = (VEIN_RADIUS_MM if vein else ARTERY_RADIUS_MM) * MM
         rho = R_g + VESSEL_RISE * radius
-        alpha = alpha_start + np.linspace(0.0, 1.0, SEGMENTS_PER_VESSEL + 1) * reach * (math.radians(70.0) - alpha_start)
-        pts = np.stack([rho * np.sin(alpha) * np.cos(phis), rho * np.sin(alpha) * np.sin(phis), rho * np.cos(alpha)], axis=1)
+        alpha = alpha_start + np.linspace(0.0, 1.0, SEGMENTS_PER_VESSEL + 1) * reach * (
+            math.radians(70.0) - alpha_start
+        )
+        pts = np.stack(
+            [rho * np.sin(alpha) * np.cos(phis), rho * np.sin(alpha) * np.sin(phis), rho * np.cos(alpha)], axis=1
+        )
         paths.append((pts, radius, bool(vein), False))
     seg_a, seg_b, seg_r, seg_v = [], [], [], []
     for pts, radius, vein, _closed in paths:

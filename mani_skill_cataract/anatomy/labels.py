@@ -1,4 +1,5 @@
 """Tissue labels of world points: the one definition the meshes, the voxel model and the metrics share."""
+
 from __future__ import annotations
 
 import enum
@@ -87,7 +88,13 @@ def tissue_at(geo: EyeGeometry, points: torch.Tensor) -> torch.Tensor:
     labels[in_lens] = Tissue.LENS_CAPSULE
     labels[in_lens & nucleus] = Tissue.LENS
 
-    iris = interior & (r >= b(geo.r_pupil)) & (r <= b(geo.r_iris)) & (z >= geo.iris_back_z(r)) & (z <= geo.iris_back_z(r) + b(geo.t_iris))
+    iris = (
+        interior
+        & (r >= b(geo.r_pupil))
+        & (r <= b(geo.r_iris))
+        & (z >= geo.iris_back_z(r))
+        & (z <= geo.iris_back_z(r) + b(geo.t_iris))
+    )
     labels[iris] = Tissue.IRIS
 
     labels[sclera] = Tissue.SCLERA
@@ -133,6 +140,7 @@ def _label_vessels(geo: EyeGeometry, p: torch.Tensor, dist_o: torch.Tensor, labe
         if hit.any():
             vein = geo.seg_is_vein[e[hit]][:, cand][torch.arange(int(hit.sum()), device=p.device), which[hit]]
             labels[e[hit], n[hit]] = torch.where(
-                vein, torch.tensor(int(Tissue.VEIN), dtype=torch.uint8, device=p.device),
+                vein,
+                torch.tensor(int(Tissue.VEIN), dtype=torch.uint8, device=p.device),
                 torch.tensor(int(Tissue.ARTERY), dtype=torch.uint8, device=p.device),
             )

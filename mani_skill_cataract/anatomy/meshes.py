@@ -24,6 +24,7 @@ The cornea is transparent in life. Sensor cameras use SAPIEN's "minimal" shader,
 the drawn cornea is not the whole corneal surface but its visible cues: the grey peripheral band that meets
 the limbus and the microscope's light reflex at the apex. The iris and pupil show through the clear centre.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,8 +36,8 @@ import torch
 import trimesh
 
 from mani_skill_cataract.anatomy.geometry import MM, EyeGeometry, build_geometry
-from mani_skill_cataract.anatomy.params import PERIPHERAL_PACHYMETRY_RADIUS_MM, EyeParams
 from mani_skill_cataract.anatomy.labels import Tissue
+from mani_skill_cataract.anatomy.params import PERIPHERAL_PACHYMETRY_RADIUS_MM, EyeParams
 
 STAGES = ("low_poly", "high_poly")
 
@@ -60,8 +61,34 @@ class Detail:
 
 
 DETAIL = {
-    "low_poly": Detail(azimuth=18, cornea_arc=4, sclera_arc=10, limbus_arc=3, iris_radial=1, lens_arc=4, tube_sides=3, tube_stride=3, smooth=False, textured=False, render_azimuth=18, render_arc=2),
-    "high_poly": Detail(azimuth=192, cornea_arc=40, sclera_arc=64, limbus_arc=16, iris_radial=24, lens_arc=32, tube_sides=4, tube_stride=1, smooth=True, textured=True, render_azimuth=64, render_arc=4),
+    "low_poly": Detail(
+        azimuth=18,
+        cornea_arc=4,
+        sclera_arc=10,
+        limbus_arc=3,
+        iris_radial=1,
+        lens_arc=4,
+        tube_sides=3,
+        tube_stride=3,
+        smooth=False,
+        textured=False,
+        render_azimuth=18,
+        render_arc=2,
+    ),
+    "high_poly": Detail(
+        azimuth=192,
+        cornea_arc=40,
+        sclera_arc=64,
+        limbus_arc=16,
+        iris_radial=24,
+        lens_arc=32,
+        tube_sides=4,
+        tube_stride=1,
+        smooth=True,
+        textured=True,
+        render_azimuth=64,
+        render_arc=4,
+    ),
 }
 
 # Width of the grey peripheral corneal band drawn for the sensor cameras, and the light reflex's radius.
@@ -122,7 +149,9 @@ def _grid_with(lo: float, hi: float, n: int, keep=()) -> np.ndarray:
     return np.unique(np.concatenate([xs, extra]))
 
 
-def revolve(profile: np.ndarray, closed: bool, azimuth: int, v: np.ndarray | None = None, smooth: bool = True) -> trimesh.Trimesh:
+def revolve(
+    profile: np.ndarray, closed: bool, azimuth: int, v: np.ndarray | None = None, smooth: bool = True
+) -> trimesh.Trimesh:
     """Surface of revolution of a (K, 2) polyline of (r, z) about the z axis.
 
     An open polyline whose ends lie on the axis gives a closed genus-0 surface; a closed polygon off the
@@ -178,7 +207,12 @@ def flat_shaded(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     uv = None
     if isinstance(mesh.visual, trimesh.visual.TextureVisuals) and mesh.visual.uv is not None:
         uv = mesh.visual.uv[mesh.faces].reshape(-1, 2)
-    out = trimesh.Trimesh(vertices=verts, faces=faces, visual=trimesh.visual.TextureVisuals(uv=uv) if uv is not None else None, process=False)
+    out = trimesh.Trimesh(
+        vertices=verts,
+        faces=faces,
+        visual=trimesh.visual.TextureVisuals(uv=uv) if uv is not None else None,
+        process=False,
+    )
     return out
 
 
@@ -281,7 +315,9 @@ def profiles(geo: EyeGeometry, detail: Detail) -> dict[str, tuple[np.ndarray, bo
     rho_in = R_g - _np(g.sclera_thickness, a_in)
     inner = np.stack([rho_in * np.sin(a_in), rho_in * np.cos(a_in)], 1)
     outer = np.stack([R_g * np.sin(a_out), R_g * np.cos(a_out)], 1)
-    v_scl = np.concatenate([(a_in - alpha_out0) / (math.pi - alpha_out0), (a_out - alpha_out0) / (math.pi - alpha_out0)])
+    v_scl = np.concatenate(
+        [(a_in - alpha_out0) / (math.pi - alpha_out0), (a_out - alpha_out0) / (math.pi - alpha_out0)]
+    )
     out["sclera"] = (np.concatenate([inner, outer]), False, np.clip(v_scl, 0, 1))
 
     # Iris: a shallow cone, pupil margin to root; texture v = 0 at the pupil, 1 at the root.
@@ -382,7 +418,17 @@ def build_meshes(params: EyeParams, stage: str) -> dict[str, trimesh.Trimesh]:
     geo = build_geometry(params, dtype=torch.float64)
     prof = profiles(geo, d)
     meshes: dict[str, trimesh.Trimesh] = {}
-    for name in ("cornea_epithelium", "cornea_bowman", "cornea_stroma", "cornea_endothelium", "limbus", "sclera", "iris", "aqueous", "vitreous"):
+    for name in (
+        "cornea_epithelium",
+        "cornea_bowman",
+        "cornea_stroma",
+        "cornea_endothelium",
+        "limbus",
+        "sclera",
+        "iris",
+        "aqueous",
+        "vitreous",
+    ):
         pts, closed, v = prof[name]
         meshes[name] = revolve(pts, closed, d.azimuth, v if d.textured else None, d.smooth)
     # The iris floats in the aqueous: its surface, turned inside out, bounds the aqueous too.
@@ -452,7 +498,12 @@ def _smooth_noise(rng, shape, scale):
     y0, x0 = np.floor(y).astype(int).clip(0, gh - 1), np.floor(x).astype(int)
     fy, fx = (y - y0)[:, None], (x - x0)[None, :]
     g = grid
-    return (g[y0][:, x0] * (1 - fy) * (1 - fx) + g[y0 + 1][:, x0] * fy * (1 - fx) + g[y0][:, x0 + 1] * (1 - fy) * fx + g[y0 + 1][:, x0 + 1] * fy * fx)
+    return (
+        g[y0][:, x0] * (1 - fy) * (1 - fx)
+        + g[y0 + 1][:, x0] * fy * (1 - fx)
+        + g[y0][:, x0 + 1] * (1 - fy) * fx
+        + g[y0 + 1][:, x0 + 1] * fy * fx
+    )
 
 
 def texture_images(seed: int = 11) -> dict[str, np.ndarray]:
@@ -464,7 +515,9 @@ def texture_images(seed: int = 11) -> dict[str, np.ndarray]:
     h, w = 256, 1024
     v = np.linspace(0, 1, h)[:, None]
     u = np.linspace(0, 1, w, endpoint=False)[None, :]
-    fibres = sum(np.sin(2 * np.pi * (k * u + 0.15 * _smooth_noise(rng, (h, w), 32))) / k**0.5 for k in (61, 97, 149, 233))
+    fibres = sum(
+        np.sin(2 * np.pi * (k * u + 0.15 * _smooth_noise(rng, (h, w), 32))) / k**0.5 for k in (61, 97, 149, 233)
+    )
     crypts = np.clip(_smooth_noise(rng, (h, w), 8), 0.8, 3.0) - 0.8
     collarette = np.exp(-(((v - 0.33) / 0.04) ** 2))
     base = np.array([0.42, 0.26, 0.13])
@@ -495,7 +548,7 @@ def texture_images(seed: int = 11) -> dict[str, np.ndarray]:
     palisade = 0.5 + 0.5 * np.sin(2 * np.pi * (180 * u + 0.3 * _smooth_noise(rng, (h, w), 8)))
     front = np.array([0.55, 0.6, 0.66])
     back = np.array([0.92, 0.88, 0.86])
-    s = (v ** 0.7)[..., None]
+    s = (v**0.7)[..., None]
     img = np.broadcast_to(front * (1 - s) + back * s, (h, w, 3)).copy()
     img *= (1 - 0.08 * palisade * np.exp(-v / 0.5))[..., None]
     out["limbus.png"] = _rgba(img)

@@ -6,6 +6,7 @@ Every default lies inside its published adult range; each field's ``range`` meta
 Geometry derived from these numbers (globe radius, posterior corneal radius, ...) is computed in
 :mod:`mani_skill_cataract.anatomy.geometry`, in metres.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -28,14 +29,28 @@ PERIPHERAL_PACHYMETRY_RADIUS_MM = 4.0
 class EyeParams:
     """One adult eye. All lengths in millimetres, angles in degrees (user-facing units)."""
 
-    axial_length_mm: float = _dim(24.0, 23.8, 24.4, "corneal apex to the back of the globe along the optical axis; sets the globe radius")
-    cornea_diameter_mm: float = _dim(11.7, 10.7, 12.6, "horizontal visible iris diameter (HVID): the clear cornea's diameter, where the limbus begins")
+    axial_length_mm: float = _dim(
+        24.0, 23.8, 24.4, "corneal apex to the back of the globe along the optical axis; sets the globe radius"
+    )
+    cornea_diameter_mm: float = _dim(
+        11.7,
+        10.7,
+        12.6,
+        "horizontal visible iris diameter (HVID): the clear cornea's diameter, where the limbus begins",
+    )
     cornea_anterior_radius_mm: float = _dim(7.8, 7.4, 8.2, "radius of curvature of the anterior corneal surface")
     cornea_central_thickness_mm: float = _dim(0.54, 0.52, 0.55, "thickness at the apex")
-    cornea_peripheral_thickness_mm: float = _dim(0.65, 0.63, 0.68, f"thickness along the surface normal at {PERIPHERAL_PACHYMETRY_RADIUS_MM} mm from the axis; it keeps rising smoothly to the limbus")
+    cornea_peripheral_thickness_mm: float = _dim(
+        0.65,
+        0.63,
+        0.68,
+        f"thickness along the surface normal at {PERIPHERAL_PACHYMETRY_RADIUS_MM} mm from the axis; it keeps rising smoothly to the limbus",
+    )
     epithelium_thickness_mm: float = _dim(0.05, 0.045, 0.055, "corneal epithelium")
     bowman_thickness_mm: float = _dim(0.012, 0.008, 0.015, "Bowman's layer, under the epithelium")
-    descemet_endothelium_thickness_mm: float = _dim(0.015, 0.012, 0.02, "Descemet's membrane (~0.01) plus endothelium (~0.005)")
+    descemet_endothelium_thickness_mm: float = _dim(
+        0.015, 0.012, 0.02, "Descemet's membrane (~0.01) plus endothelium (~0.005)"
+    )
     limbus_width_mm: float = _dim(1.5, 1.0, 2.0, "width of the limbal ring outside the clear cornea")
     sclera_thickness_limbus_mm: float = _dim(0.53, 0.5, 0.56, "sclera at the posterior edge of the limbus")
     sclera_thickness_equator_mm: float = _dim(0.39, 0.37, 0.42, "sclera at the equator")
@@ -46,11 +61,21 @@ class EyeParams:
     pupil_diameter_mm: float = _dim(7.0, 6.0, 8.0, "pupil dilated for surgery")
     lens_thickness_mm: float = _dim(4.1, 4.0, 4.2, "lens thickness on the axis")
     lens_diameter_mm: float = _dim(9.8, 9.0, 10.0, "lens equator diameter")
-    lens_anterior_radius_mm: float = _dim(10.0, 9.5, 10.5, "anterior lens radius; the posterior radius (~5.7 mm) follows from thickness and diameter")
+    lens_anterior_radius_mm: float = _dim(
+        10.0, 9.5, 10.5, "anterior lens radius; the posterior radius (~5.7 mm) follows from thickness and diameter"
+    )
     lens_capsule_thickness_mm: float = _dim(0.015, 0.01, 0.02, "lens capsule")
     optic_nerve_diameter_mm: float = _dim(3.5, 3.0, 4.0, "optic nerve where it leaves the globe")
-    optic_nerve_offset_deg: float = _dim(15.0, 10.0, 20.0, "angle between the optical axis and the nerve, toward the nasal side")
-    vessel_seed: int = field(default=7, metadata={"range": (0, 2**31 - 1), "doc": "seed of the procedural vessel layout (episcleral veins and arteries, limbal arcade)"})
+    optic_nerve_offset_deg: float = _dim(
+        15.0, 10.0, 20.0, "angle between the optical axis and the nerve, toward the nasal side"
+    )
+    vessel_seed: int = field(
+        default=7,
+        metadata={
+            "range": (0, 2**31 - 1),
+            "doc": "seed of the procedural vessel layout (episcleral veins and arteries, limbal arcade)",
+        },
+    )
 
     def __post_init__(self):
         for f in fields(self):
@@ -59,7 +84,11 @@ class EyeParams:
             if f.type in ("int", int):
                 ok = isinstance(value, (int, np.integer)) and lo <= value <= hi
             else:
-                ok = isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and lo <= value <= hi
+                ok = (
+                    isinstance(value, (int, float, np.floating, np.integer))
+                    and math.isfinite(value)
+                    and lo <= value <= hi
+                )
             if not ok:
                 raise ValueError(
                     f"EyeParams.{f.name}={value!r} is outside its published range [{lo}, {hi}] ({f.metadata['doc']})"
@@ -100,5 +129,8 @@ class EyeParams:
     @classmethod
     def describe(cls) -> str:
         """A table of every field with its default and range, for docs and ``--help``."""
-        rows = [f"{f.name:36s} {f.default!s:>7}  [{f.metadata['range'][0]}, {f.metadata['range'][1]}]  {f.metadata['doc']}" for f in fields(cls)]
+        rows = [
+            f"{f.name:36s} {f.default!s:>7}  [{f.metadata['range'][0]}, {f.metadata['range'][1]}]  {f.metadata['doc']}"
+            for f in fields(cls)
+        ]
         return "\n".join(rows)

@@ -64,6 +64,7 @@ the wound in mm and degrees (``wound_phi_deg``: clock angle of the external open
 cornea so far; ``perforations``; ``blade_angle_deg``: blade plane to iris plane now), the technique flags
 ``technique_<flag>`` (raised so far; all False in the low-poly stage) and the tissue counts above.
 """
+
 from __future__ import annotations
 
 import math
@@ -86,8 +87,15 @@ from mani_skill_cataract.agents.keratome import CONTROL_MODES, Keratome, keratom
 from mani_skill_cataract.anatomy import Eye, EyeParams, Tissue
 from mani_skill_cataract.anatomy.eye import mesh_dir
 from mani_skill_cataract.anatomy.geometry import sample_eye_params
-from mani_skill_cataract.anatomy.meshes import APPEARANCE, DRAPE_HEIGHT_M, GLASS_APPEARANCE, RENDER_MESH, RENDERED_PARTS, STAGES
 from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS
+from mani_skill_cataract.anatomy.meshes import (
+    APPEARANCE,
+    DRAPE_HEIGHT_M,
+    GLASS_APPEARANCE,
+    RENDER_MESH,
+    RENDERED_PARTS,
+    STAGES,
+)
 from mani_skill_cataract.arrays import NumpyOps, ops_for_device, state_rows
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
@@ -98,7 +106,14 @@ from mani_skill_cataract.tissue import TissueModel, check_voxel_size
 from mani_skill_cataract.tissue.model import check_elastic_limits
 from mani_skill_cataract.tissue.store import grid_for_eye, wound_tile_dir
 from mani_skill_cataract.tissue.visual import TEXELS_PER_TILE, TILES, WoundPainter
-from mani_skill_cataract.tissue.wound import OPENINGS, measure_opening, measure_openings, surface_voxels, tunnel_length, wound_geometry
+from mani_skill_cataract.tissue.wound import (
+    OPENINGS,
+    measure_opening,
+    measure_openings,
+    surface_voxels,
+    tunnel_length,
+    wound_geometry,
+)
 
 # Default control mode per stage: the low-poly stage has fewer degrees of freedom (the paper's curriculum).
 STAGE_CONTROL_MODE = {"low_poly": "pd_ee_delta_pos", "high_poly": "pd_ee_delta_pose"}
@@ -114,10 +129,24 @@ EDGE_SAMPLES_PER_EDGE = 9
 DEFAULT_VOXEL_SIZE_M = 0.05e-3
 OPENED_WIDTH_FRACTION = 0.8  # the internal opening's width, as a fraction of the blade's, that completes the cut
 # The wound's entries of info: its measures (float32; mm, degrees) and its indices (int64)
-WOUND_VALUE_KEYS = ("wound_phi_deg", "entry_inside_limbus_mm", "external_width_mm", "internal_width_mm", "tunnel_length_mm")
+WOUND_VALUE_KEYS = (
+    "wound_phi_deg",
+    "entry_inside_limbus_mm",
+    "external_width_mm",
+    "internal_width_mm",
+    "tunnel_length_mm",
+)
 WOUND_INDEX_KEYS = ("sector", "half", "perforations")
 
-_WRONG_HIGH = (Tissue.SCLERA, Tissue.VEIN, Tissue.ARTERY, Tissue.IRIS, Tissue.LENS_CAPSULE, Tissue.LENS, Tissue.OPTIC_NERVE)
+_WRONG_HIGH = (
+    Tissue.SCLERA,
+    Tissue.VEIN,
+    Tissue.ARTERY,
+    Tissue.IRIS,
+    Tissue.LENS_CAPSULE,
+    Tissue.LENS,
+    Tissue.OPTIC_NERVE,
+)
 WRONG_TISSUES = {"high_poly": _WRONG_HIGH, "low_poly": _WRONG_HIGH + (Tissue.LIMBUS,)}
 
 # The reward's constants, registered as kwargs so that trajectory files record them.
@@ -128,10 +157,15 @@ def _needs_rendering(obs_mode: str | None) -> bool:
     """Whether an obs mode asks for camera data (ManiSkill's default obs mode is "state")."""
     if obs_mode is None:
         return False
-    return any(k in obs_mode for k in ("rgb", "depth", "segmentation", "pointcloud", "sensor_data", "normal", "albedo", "position"))
+    return any(
+        k in obs_mode
+        for k in ("rgb", "depth", "segmentation", "pointcloud", "sensor_data", "normal", "albedo", "position")
+    )
 
 
-@register_env("CataractIncision-v1", max_episode_steps=200, technique_rules=TechniqueRules().to_dict(), **DEFAULT_REWARD)
+@register_env(
+    "CataractIncision-v1", max_episode_steps=200, technique_rules=TechniqueRules().to_dict(), **DEFAULT_REWARD
+)
 class CataractIncisionEnv(BaseEnv):
     """Cataract-surgery incision with a keratome (see the module docstring for arguments and frames)."""
 
@@ -199,8 +233,12 @@ class CataractIncisionEnv(BaseEnv):
         self.observe_target = bool(observe_target)
         self.technique_rules = TechniqueRules.from_kwargs(technique_rules)
         self.reward_params = RewardParams(
-            correct=reward_correct, success=reward_success, fail=reward_fail, time_penalty=reward_time_penalty,
-            distance_per_mm=reward_distance_per_mm, technique_penalty=reward_technique_penalty,
+            correct=reward_correct,
+            success=reward_success,
+            fail=reward_fail,
+            time_penalty=reward_time_penalty,
+            distance_per_mm=reward_distance_per_mm,
+            technique_penalty=reward_technique_penalty,
         )
         reward_mode = kwargs.get("reward_mode") or (args[2] if len(args) > 2 else None)
         if self.voxel_size_m is None and reward_mode is None:
@@ -215,7 +253,10 @@ class CataractIncisionEnv(BaseEnv):
         render_backend = select_render_backend(render_backend)
         obs_mode = kwargs.get("obs_mode") or (args[1] if len(args) > 1 else None)
         # The wound's tiles (16 actors and textures per env) only where images are made: sensor obs or render().
-        self._draws_wound = _needs_rendering(obs_mode) or (kwargs.get("render_mode") or (args[4] if len(args) > 4 else None)) is not None
+        self._draws_wound = (
+            _needs_rendering(obs_mode)
+            or (kwargs.get("render_mode") or (args[4] if len(args) > 4 else None)) is not None
+        )
         self._wound_painter: WoundPainter | None = None
         self._warned_undrawn = False
         if render_backend == "none" and _needs_rendering(obs_mode):
@@ -251,10 +292,14 @@ class CataractIncisionEnv(BaseEnv):
             return sapien_utils.look_at(target + d * np.array([0, -math.cos(e), math.sin(e)]), target)
         if view == "corner":  # from the inferior-temporal corner, 50 deg above the iris plane
             e, a = math.radians(50.0), math.radians(-45.0)
-            return sapien_utils.look_at(target + d * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)]), target)
+            return sapien_utils.look_at(
+                target + d * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)]), target
+            )
         if view == "human":
             e, a = math.radians(40.0), math.radians(-60.0)
-            return sapien_utils.look_at(target + 1.2 * d * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)]), target)
+            return sapien_utils.look_at(
+                target + 1.2 * d * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)]), target
+            )
         raise KeyError(view)
 
     @property
@@ -267,7 +312,9 @@ class CataractIncisionEnv(BaseEnv):
     @property
     def _default_human_render_camera_configs(self):
         # The default shader blends alpha: with render_mode set, a glassy corneal surface shows to people.
-        return CameraConfig("render_camera", self._camera_pose("human"), 512, 512, CAMERA_FOV_RAD, 0.005, 0.5, shader_pack="default")
+        return CameraConfig(
+            "render_camera", self._camera_pose("human"), 512, 512, CAMERA_FOV_RAD, 0.005, 0.5, shader_pack="default"
+        )
 
     # ---------------------------------------------------------------------------------------------- scene
     def _load_agent(self, options: dict):
@@ -282,7 +329,9 @@ class CataractIncisionEnv(BaseEnv):
     def _load_scene(self, options: dict):
         if self.randomize_anatomy:
             params = [
-                sample_eye_params(np.random.default_rng(int(self._batched_episode_rng[i].randint(2**31))), fixed=self.eye_overrides)
+                sample_eye_params(
+                    np.random.default_rng(int(self._batched_episode_rng[i].randint(2**31))), fixed=self.eye_overrides
+                )
                 for i in range(self.num_envs)
             ]
         else:
@@ -295,7 +344,9 @@ class CataractIncisionEnv(BaseEnv):
             if shared:
                 self.eye_parts[part] = self._build_part(part, mesh_dir(params[0], self.stage), materials[part], None)
             else:
-                actors = [self._build_part(part, mesh_dir(p, self.stage), materials[part], i) for i, p in enumerate(params)]
+                actors = [
+                    self._build_part(part, mesh_dir(p, self.stage), materials[part], i) for i, p in enumerate(params)
+                ]
                 self.eye_parts[part] = Actor.merge(actors, name=part)
         self.drape = self._build_drape()
         if self.voxel_size_m is not None:
@@ -315,7 +366,9 @@ class CataractIncisionEnv(BaseEnv):
                 base_color=list(GLASS_APPEARANCE["base_color"]), roughness=GLASS_APPEARANCE["roughness"], metallic=0.0
             )
             builder = self.scene.create_actor_builder()
-            builder.add_visual_from_file(str(mesh_dir(params[0], self.stage) / "render" / "cornea_glass.glb"), material=glass)
+            builder.add_visual_from_file(
+                str(mesh_dir(params[0], self.stage) / "render" / "cornea_glass.glb"), material=glass
+            )
             builder.initial_pose = sapien.Pose()
             glass_actor = builder.build_kinematic(name="cornea_glass")  # hide_visual needs a body
             self.scene.remove_from_state_dict_registry(glass_actor)  # a view aid, not state: same state either way
@@ -371,7 +424,9 @@ class CataractIncisionEnv(BaseEnv):
             if self.tissue is not None and self._render_device is not None and not self._warned_undrawn:
                 warnings.warn(
                     "this env was made with a state obs mode and no render_mode, so it draws no wound: its images show "
-                    "the eye uncut; give it a render_mode or a visual obs mode to see the wound", stacklevel=3)
+                    "the eye uncut; give it a render_mode or a visual obs mode to see the wound",
+                    stacklevel=3,
+                )
                 self._warned_undrawn = True
             return
         if not self._unpainted:
@@ -410,10 +465,14 @@ class CataractIncisionEnv(BaseEnv):
     def _materials(self) -> dict[str, sapien.render.RenderMaterial]:
         out = {}
         for part, look in APPEARANCE.items():
-            mat = sapien.render.RenderMaterial(base_color=list(look["base_color"]), roughness=look["roughness"], metallic=look["metallic"])
+            mat = sapien.render.RenderMaterial(
+                base_color=list(look["base_color"]), roughness=look["roughness"], metallic=look["metallic"]
+            )
             if self.stage == "high_poly" and look["texture"]:
                 # Mipmaps: a 1024-texel texture drawn over ~100 pixels would otherwise alias and thrash caches.
-                mat.base_color_texture = sapien.render.RenderTexture2D(str(EYE_ASSET_DIR / "textures" / look["texture"]), mipmap_levels=6)
+                mat.base_color_texture = sapien.render.RenderTexture2D(
+                    str(EYE_ASSET_DIR / "textures" / look["texture"]), mipmap_levels=6
+                )
                 mat.base_color = [1.0, 1.0, 1.0, look["base_color"][3]]
             out[part] = mat
         return out
@@ -433,7 +492,8 @@ class CataractIncisionEnv(BaseEnv):
         builder = self.scene.create_actor_builder()
         builder.add_cylinder_visual(
             pose=sapien.Pose([0, 0, DRAPE_HEIGHT_M], [0.7071068, 0, 0.7071068, 0]),
-            radius=0.06, half_length=0.0005,
+            radius=0.06,
+            half_length=0.0005,
             material=sapien.render.RenderMaterial(base_color=[0.12, 0.3, 0.33, 1.0], roughness=0.9),
         )
         builder.initial_pose = sapien.Pose()
@@ -469,7 +529,9 @@ class CataractIncisionEnv(BaseEnv):
         dev = self.device
         # Drawn from ManiSkill's per-sub-scene episode RNGs, not torch's global one: those are seeded by a seeded
         # reset and carried on by the unseeded ones after it (auto-resets), so whole runs repeat from one seed.
-        draws = torch.as_tensor(self._batched_episode_rng[env_idx.cpu().numpy()].rand(7), dtype=torch.float32, device=dev)
+        draws = torch.as_tensor(
+            self._batched_episode_rng[env_idx.cpu().numpy()].rand(7), dtype=torch.float32, device=dev
+        )
         u = lambda k, lo, hi: lo + (hi - lo) * draws[:, k]  # noqa: E731
         r = START_RADIUS_M * torch.sqrt(draws[:, 0])
         phi = u(1, -math.pi, math.pi)
@@ -507,7 +569,8 @@ class CataractIncisionEnv(BaseEnv):
             # A compact summary, never the grid: voxels removed and stress per tissue, and how deep the tip is.
             ops, v, t = self._ops, self._ops.view, self.tissue
             summary = dict(
-                tissue_removed=v(t.cut_count) + v(t.torn_count), tissue_stress_m3=v(t.stress_m3),
+                tissue_removed=v(t.cut_count) + v(t.torn_count),
+                tissue_stress_m3=v(t.stress_m3),
                 tip_depth_m=-v(self._tool_state()[1])[:, :1],  # the edge's first point is the tip
             )
             extra.update({k: ops.tensor(ops.astype(x, ops.float32)) for k, x in summary.items()})
@@ -562,16 +625,22 @@ class CataractIncisionEnv(BaseEnv):
         wrong = (counts[0] + counts[1])[:, self._wrong_labels].any(1)
         flags = ops.copy(v(self._flags).T)  # one contiguous row per flag
         opened = ops.copy(v(self._opened))
-        complete = opened if self.stage == "low_poly" else opened & (v(self.edge_to_eye_distance()) > 0)  # high: withdrawn too
+        complete = (
+            opened if self.stage == "low_poly" else opened & (v(self.edge_to_eye_distance()) > 0)
+        )  # high: withdrawn too
         target = ops.copy(v(self._target))
-        torn_area = counts[1].sum(1) * t.torn_voxel_area_m2  # m^2 (TissueModel.torn_area_m2)
+        torn_area = ops.astype(counts[1].sum(1), ops.float64) * t.torn_voxel_area_m2  # m^2 (TissueModel.torn_area_m2)
         fail = wrong | flags[self._terminal_flags].any(0)
         if self.stage == "high_poly":
             fail = fail | self.technique_rules.gross_tear(torn_area)
         values = dict(
-            success=complete & ~wrong & ~flags.any(0), fail=fail,
-            target_sector=target, in_target_sector=self._wound_indices[0] == target, incision_opened=opened,
-            chamber_depth_mm=v(self._chamber_depth) * 1e3, blade_angle_deg=self._blade_angle_deg(),
+            success=complete & ~wrong & ~flags.any(0),
+            fail=fail,
+            target_sector=target,
+            in_target_sector=self._wound_indices[0] == target,
+            incision_opened=opened,
+            chamber_depth_mm=v(self._chamber_depth) * 1e3,
+            blade_angle_deg=self._blade_angle_deg(),
         )
         info = {k: ops.tensor(x) for k, x in values.items()}
         # The stage and the wound's entries change seldom: copies of them, never the same data twice.
@@ -579,7 +648,9 @@ class CataractIncisionEnv(BaseEnv):
         info.update(zip(WOUND_VALUE_KEYS, ops.tensor(ops.copy(self._wound_values)).unbind(0)))
         info.update(zip(WOUND_INDEX_KEYS, ops.tensor(ops.copy(self._wound_indices)).unbind(0)))
         info.update(zip(self._flag_keys, ops.tensor(flags).unbind(0)))
-        info.update(zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), ops.tensor(counts).unbind(0)))
+        info.update(
+            zip(("tissue_cut", "tissue_torn", "tissue_cut_step", "tissue_torn_step"), ops.tensor(counts).unbind(0))
+        )
         info["tissue_stress_m3"] = ops.tensor(ops.astype(v(t.stress_m3), ops.float32))
         info["tissue_indentation_mm"] = ops.tensor(ops.astype(v(t.indentation_m) * 1e3, ops.float32))
         info["tissue_torn_area_mm2"] = ops.tensor(ops.astype(torn_area * 1e6, ops.float32))
@@ -676,7 +747,9 @@ class CataractIncisionEnv(BaseEnv):
                 continue
             env, ijk = self._surface[name]
             sel = ops.isin(env, envs)
-            for k, x in measure_opening(self.tissue.grid, name, ops.searchsorted(envs, env[sel]), ijk[sel], len(envs)).items():
+            for k, x in measure_opening(
+                self.tissue.grid, name, ops.searchsorted(envs, env[sel]), ijk[sel], len(envs)
+            ).items():
                 if k.endswith("_center_m"):
                     v(self._centres[name])[envs] = x
                     x = ops.astype(x, ops.float32)
@@ -702,8 +775,12 @@ class CataractIncisionEnv(BaseEnv):
         # breaks every equality check on info (gymnasium's check_env, replays compared step by step). Converted
         # together: a wound changes on many steps of an incision.
         lengths = ops.stack([inside, w["external_width_m"], w["internal_width_m"], w["tunnel_length_m"]])
-        self._wound_values = ops.nan_to_num(ops.astype(ops.cat([ops.rad2deg(phi)[None], lengths * 1e3]), ops.float32), nan=0.0)
-        self._wound_indices = ops.stack([sector, half_of_sector(sector), ops.astype(w["internal_perforations"], ops.int64)])
+        self._wound_values = ops.nan_to_num(
+            ops.astype(ops.cat([ops.rad2deg(phi)[None], lengths * 1e3]), ops.float32), nan=0.0
+        )
+        self._wound_indices = ops.stack(
+            [sector, half_of_sector(sector), ops.astype(w["internal_perforations"], ops.int64)]
+        )
 
     def _blade_angle_deg(self):
         """(B,) angle (degrees) between the blade's plane and the iris plane: that of its face normal to the axis
@@ -754,12 +831,20 @@ class CataractIncisionEnv(BaseEnv):
             return  # lenient: no technique rules
         limbus = int(Tissue.LIMBUS)
         now = self.technique_rules.violations(
-            entry_inside_limbus_m=v(self._entry_inside_limbus), limbus_cut=v(t.cut_count)[:, limbus] + v(t.torn_count)[:, limbus],
-            opened=opened, withdrawn=opened & (v(self.edge_to_eye_distance()) > 0), tunnel_length_m=w["tunnel_length_m"],
-            external_width_m=w["external_width_m"], internal_width_m=w["internal_width_m"],
-            blade_width_m=width, voxel_size_m=t.grid.voxel_size_m, blade_angle_deg=self._blade_angle_deg(),
-            tip_in_cornea=in_cornea, perforations=w["internal_perforations"], chamber_depth_m=chamber_depth,
-            torn_area_m2=v(t.torn_count).sum(1) * t.torn_voxel_area_m2,
+            entry_inside_limbus_m=v(self._entry_inside_limbus),
+            limbus_cut=v(t.cut_count)[:, limbus] + v(t.torn_count)[:, limbus],
+            opened=opened,
+            withdrawn=opened & (v(self.edge_to_eye_distance()) > 0),
+            tunnel_length_m=w["tunnel_length_m"],
+            external_width_m=w["external_width_m"],
+            internal_width_m=w["internal_width_m"],
+            blade_width_m=width,
+            voxel_size_m=t.grid.voxel_size_m,
+            blade_angle_deg=self._blade_angle_deg(),
+            tip_in_cornea=in_cornea,
+            perforations=w["internal_perforations"],
+            chamber_depth_m=chamber_depth,
+            torn_area_m2=ops.astype(v(t.torn_count).sum(1), ops.float64) * t.torn_voxel_area_m2,
         )
         flags = v(self._flags)
         new_flags[...] = now & ~flags
@@ -796,8 +881,10 @@ class CataractIncisionEnv(BaseEnv):
             # Per-episode task state: the surgeon's target (drawn at reset, which replays skip) and what the
             # incision has done so far.
             state["task"] = dict(
-                target_sector=self._target[:, None].clone(), flags=self._flags.to(torch.int16),
-                opened=self._opened[:, None].to(torch.int16), chamber_depth_m=self._chamber_depth[:, None].clone(),
+                target_sector=self._target[:, None].clone(),
+                flags=self._flags.to(torch.int16),
+                opened=self._opened[:, None].to(torch.int16),
+                chamber_depth_m=self._chamber_depth[:, None].clone(),
             )
         return state
 
@@ -822,7 +909,9 @@ class CataractIncisionEnv(BaseEnv):
             self._target[idx] = rows(task["target_sector"], torch.int64)[:, 0]
             self._flags[idx] = rows(task["flags"], torch.int16).bool()
             self._opened[idx] = rows(task["opened"], torch.int16)[:, 0].bool()
-            self._chamber_depth[idx] = torch.as_tensor(task["chamber_depth_m"], device=self.device).reshape(-1).to(torch.float32)
+            self._chamber_depth[idx] = (
+                torch.as_tensor(task["chamber_depth_m"], device=self.device).reshape(-1).to(torch.float32)
+            )
 
     def set_state(self, state, env_idx: torch.Tensor | None = None):
         """Set the state from get_state()'s flat vector, tissue included.
@@ -872,7 +961,9 @@ class CataractIncisionEnv(BaseEnv):
         single = tuple(self._orig_single_action_space.shape)
         accepted = [(self.num_envs, *single)] + ([single] if self.num_envs == 1 else [])
         if shape not in accepted:
-            hint = "; affine takes its 3x4 matrix [R | t] row-major as 12 numbers" if self.control_mode == "affine" else ""
+            hint = (
+                "; affine takes its 3x4 matrix [R | t] row-major as 12 numbers" if self.control_mode == "affine" else ""
+            )
             raise ValueError(
                 f"action of shape {shape} does not fit control_mode={self.control_mode!r} with num_envs={self.num_envs}: "
                 f"expected {' or '.join(str(a) for a in accepted)}{hint}"

@@ -8,6 +8,7 @@ incision went. The surgeon (:mod:`mani_skill_cataract.surgeons.reference`) appro
 angle of a 2 mm tunnel, cuts through the stroma into the anterior chamber and, in the high-poly stage, withdraws
 along the same line; the low-poly stage ends when the wound opens.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -58,8 +59,14 @@ def render_stage(args: Args, stage: str) -> list[Path]:
     out = args.out / stage
     out.mkdir(parents=True, exist_ok=True)
     sector = check_sector(int(args.sector) if args.sector.isdigit() else args.sector)
-    env = gym.make("CataractIncision-v1", obs_mode="rgb", stage=stage, control_mode=CONTROL_MODE,
-                   render_mode="rgb_array", target_sector=sector)
+    env = gym.make(
+        "CataractIncision-v1",
+        obs_mode="rgb",
+        stage=stage,
+        control_mode=CONTROL_MODE,
+        render_mode="rgb_array",
+        target_sector=sector,
+    )
     obs, info = env.reset(seed=args.seed)
     surgeon = ReferenceSurgeon(env)
     surgeon.reset(args.seed, info)
@@ -90,9 +97,11 @@ def render_stage(args: Args, stage: str) -> list[Path]:
         written.append(path)
     done = "success" if bool(info["success"]) else ("failure" if bool(info["fail"]) else "not complete")
     sector_now = int(info["sector"][0])
-    print(f"[{stage}] {done} after {int(info['elapsed_steps'][0])} steps: wound in "
-          f"{SECTOR_NAMES[sector_now] if sector_now >= 0 else 'no sector'}, tunnel {float(info['tunnel_length_mm'][0]):.2f} mm, "
-          f"external opening {float(info['external_width_mm'][0]):.2f} mm wide")
+    print(
+        f"[{stage}] {done} after {int(info['elapsed_steps'][0])} steps: wound in "
+        f"{SECTOR_NAMES[sector_now] if sector_now >= 0 else 'no sector'}, tunnel {float(info['tunnel_length_mm'][0]):.2f} mm, "
+        f"external opening {float(info['external_width_mm'][0]):.2f} mm wide"
+    )
     env.close()
     return written
 

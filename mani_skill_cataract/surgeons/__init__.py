@@ -1,4 +1,5 @@
 """Scripted surgeons acting through the env's public action interface."""
+
 from mani_skill_cataract.surgeons.reference import (
     BAD_INCISIONS,
     ReferenceSurgeon,

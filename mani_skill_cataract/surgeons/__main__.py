@@ -5,6 +5,7 @@
 Each (stage, sector) gets its own env with ``target_sector`` set; every episode is a reset seed. Prints a table of
 the success and in-target rates and counts of the reasons episodes were not good.
 """
+
 from __future__ import annotations
 
 import time
@@ -52,8 +53,14 @@ def measure(args: Args) -> dict:
     for stage in args.stages:
         for sector in (check_sector(int(s) if s.isdigit() else s) for s in args.sectors):
             env = gym.make(
-                ENV_ID, stage=stage, obs_mode="state", render_backend="none", control_mode=CONTROL_MODE,
-                target_sector=sector, sector_layout=args.sector_layout, blade_width_mm=args.blade_width_mm,
+                ENV_ID,
+                stage=stage,
+                obs_mode="state",
+                render_backend="none",
+                control_mode=CONTROL_MODE,
+                target_sector=sector,
+                sector_layout=args.sector_layout,
+                blade_width_mm=args.blade_width_mm,
                 randomize_anatomy=args.randomize_anatomy,
             )
             row = dict(episodes=0, success=0, in_target=0, good=0, reasons={}, seconds=0.0)
@@ -71,14 +78,20 @@ def measure(args: Args) -> dict:
                     if not good:
                         for k, v in failure_reasons(env, result).items():
                             row["reasons"][k] = row["reasons"].get(k, 0) + int(v[0])
-                        print(f"  {stage} {SECTOR_NAMES[sector]} seed {seed}: not good: "
-                              f"{[k for k, v in failure_reasons(env, result).items() if bool(v[0])]}", flush=True)
+                        print(
+                            f"  {stage} {SECTOR_NAMES[sector]} seed {seed}: not good: "
+                            f"{[k for k, v in failure_reasons(env, result).items() if bool(v[0])]}",
+                            flush=True,
+                        )
                     row["seconds"] += time.perf_counter() - t0
             finally:
                 env.close()
             table[(stage, sector)] = row
-            print(f"{stage} {SECTOR_NAMES[sector]}: {row['success']}/{row['episodes']} success, "
-                  f"{row['in_target']}/{row['episodes']} in target ({row['seconds']:.0f} s)", flush=True)
+            print(
+                f"{stage} {SECTOR_NAMES[sector]}: {row['success']}/{row['episodes']} success, "
+                f"{row['in_target']}/{row['episodes']} in target ({row['seconds']:.0f} s)",
+                flush=True,
+            )
     return table
 
 

@@ -44,6 +44,7 @@ Defects, for tests and for demonstrations of bad technique, are parameters of th
 Success rate: ``python -m mani_skill_cataract.surgeons --episodes-per-sector 20 --stages low_poly
 high_poly [--randomize-anatomy] [--blade-width-mm 2.75]`` prints a sector x stage table.
 """
+
 from __future__ import annotations
 
 import math
@@ -54,9 +55,9 @@ import torch
 from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle, quaternion_to_matrix
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
-from mani_skill_cataract.rotations import euler_zyx_to_matrix
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS, Tissue, tissue_at
+from mani_skill_cataract.rotations import euler_zyx_to_matrix
 from mani_skill_cataract.sectors import SectorLayout, check_sector
 from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 
@@ -232,7 +233,11 @@ def _line_crossings(geo, entry, rot, lateral, s, margin=0.0):
     lateral (K,) offsets y (m); s (S,) advances along the axis. Returns s_anterior, s_posterior (B, K).
     """
     d, yt = rot[:, :, 0], rot[:, :, 1]
-    pts = entry[:, None, None] + lateral[None, :, None, None] * yt[:, None, None] + s[None, None, :, None] * d[:, None, None]
+    pts = (
+        entry[:, None, None]
+        + lateral[None, :, None, None] * yt[:, None, None]
+        + s[None, None, :, None] * d[:, None, None]
+    )
     B, K, S = pts.shape[:3]
     flat = pts.reshape(B, K * S, 3)
     f_out = geo.surface_distance(flat).reshape(B, K, S)
@@ -303,7 +308,11 @@ def check_path(geo, entry, rot, s_from, s_to, blade: BladeGeometry):
 
 
 def plan_incision(
-    geo: EyeGeometry, blade: BladeGeometry, phi: torch.Tensor, params: SurgeonParams, rules: TechniqueRules | None = None
+    geo: EyeGeometry,
+    blade: BladeGeometry,
+    phi: torch.Tensor,
+    params: SurgeonParams,
+    rules: TechniqueRules | None = None,
 ) -> IncisionPlan:
     """The incision of every env (see the module docstring); ``geo`` float64 on the CPU, ``phi`` (B,), ``rules``
     the env's technique rules (their smallest blade angle bounds the flattening; default: the default rules)."""
@@ -316,7 +325,9 @@ def plan_incision(
         torch.set_num_threads(threads)
 
 
-def _plan(geo: EyeGeometry, blade: BladeGeometry, phi: torch.Tensor, params: SurgeonParams, rules: TechniqueRules) -> IncisionPlan:
+def _plan(
+    geo: EyeGeometry, blade: BladeGeometry, phi: torch.Tensor, params: SurgeonParams, rules: TechniqueRules
+) -> IncisionPlan:
     B = phi.shape[0]
     min_angle = math.radians(rules.blade_angle_deg[0])  # flattening stops where the blade_angle flag would rise
     r_e = (geo.r_l - params.entry_offset_m)[:, None]
@@ -363,8 +374,19 @@ def _plan(geo: EyeGeometry, blade: BladeGeometry, phi: torch.Tensor, params: Sur
     # Tip-down 10 deg at the incision azimuth: the tool's body is above its tip during the whole approach.
     rot_high = euler_zyx_to_matrix(phi + math.pi, torch.full_like(phi, math.radians(10.0)), torch.zeros_like(phi))
     return IncisionPlan(
-        phi=phi, blade_angle=angle, entry=entry, rot=rot, axis=d, pre_entry=pre, high=high, rot_high=rot_high,
-        s_goal=s_goal, predicted_tunnel=tunnel, predicted_external=ext, max_tip_depth=depth, path_clear=clear,
+        phi=phi,
+        blade_angle=angle,
+        entry=entry,
+        rot=rot,
+        axis=d,
+        pre_entry=pre,
+        high=high,
+        rot_high=rot_high,
+        s_goal=s_goal,
+        predicted_tunnel=tunnel,
+        predicted_external=ext,
+        max_tip_depth=depth,
+        path_clear=clear,
         flattened_deg=torch.rad2deg(angle0 - angle),
     )
 
@@ -381,7 +403,9 @@ def _rot_z(angle: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], -2)
 
 
-def incision_azimuth(params: SurgeonParams, layout: SectorLayout, target: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+def incision_azimuth(
+    params: SurgeonParams, layout: SectorLayout, target: torch.Tensor, rng: np.random.Generator
+) -> torch.Tensor:
     """(B,) entry azimuth (rad): the sector's centre (params' sector, else each env's ``target``) plus jitter."""
     B = target.shape[0]
     if params.target_phi_rad is not None:
@@ -552,7 +576,8 @@ class ReferenceSurgeon:
         tremor (the closed loop takes the last draw back out), zero where the surgeon does not tremble now."""
         prm, B = self.params, self.num_envs
         noise = self._tremor_rng.normal(0.0, 1.0, (B, 6)) * np.repeat(
-            [prm.tremor_m / self.max_step_m, prm.tremor_rad / self.max_turn_rad], 3)
+            [prm.tremor_m / self.max_step_m, prm.tremor_rad / self.max_turn_rad], 3
+        )
         noise = torch.as_tensor(noise, dtype=torch.float64)
         if not prm.tremor_everywhere:
             noise[~(u.edge_to_eye_distance().detach().reshape(B, -1).amin(1) < 0).cpu()] = 0.0
@@ -589,7 +614,9 @@ def _select_rows(info: dict, rows: torch.Tensor, into: dict) -> dict:
     return out
 
 
-def run_episode(env, seed: int | None = None, params: SurgeonParams | None = None, max_steps: int | None = None) -> dict:
+def run_episode(
+    env, seed: int | None = None, params: SurgeonParams | None = None, max_steps: int | None = None
+) -> dict:
     """Reset ``env`` with ``seed`` and run the reference surgeon until every env's episode ends.
 
     An env's episode ends at ``terminated | truncated`` (standard RL semantics; the low-poly stage terminates when
@@ -631,8 +658,14 @@ def run_episode(env, seed: int | None = None, params: SurgeonParams | None = Non
         if bool(ended.all()):
             break
     return dict(
-        info=final, terminated=term_all, truncated=trunc_all, steps=steps, surgeon_done=surgeon.done.clone(),
-        plan=surgeon.plan, surgeon=surgeon, max_steps=limit,
+        info=final,
+        terminated=term_all,
+        truncated=trunc_all,
+        steps=steps,
+        surgeon_done=surgeon.done.clone(),
+        plan=surgeon.plan,
+        surgeon=surgeon,
+        max_steps=limit,
     )
 
 
@@ -640,10 +673,17 @@ def _wound_rules(env, info: dict) -> torch.Tensor:
     """(B,) bool: the wound's measures meet the env's technique rules (entry band, tunnel, widths). The high-poly
     stage flags these itself; the low-poly stage (lenient) does not, so for it they are checked here."""
     u = env.unwrapped
-    m = {k: info[f"{k}_mm"].cpu().double() * 1e-3 for k in ("entry_inside_limbus", "tunnel_length", "external_width", "internal_width")}
+    m = {
+        k: info[f"{k}_mm"].cpu().double() * 1e-3
+        for k in ("entry_inside_limbus", "tunnel_length", "external_width", "internal_width")
+    }
     return u.technique_rules.wound_within(
-        m["entry_inside_limbus"], m["tunnel_length"], m["external_width"], m["internal_width"],
-        u.agent.blade.width_m, u.tissue.grid.voxel_size_m,
+        m["entry_inside_limbus"],
+        m["tunnel_length"],
+        m["external_width"],
+        m["internal_width"],
+        u.agent.blade.width_m,
+        u.tissue.grid.voxel_size_m,
     )
 
 

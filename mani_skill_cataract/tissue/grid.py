@@ -8,6 +8,7 @@ is small: at 0.05 mm the default eye has 1.9M tissue voxels (0.23 MB of bits per
 (29 MB per environment; the runs and their column index, shared by all environments, take 189 MB). Measured by
 benchmarks/tissue_step.py.
 """
+
 from __future__ import annotations
 
 import copy
@@ -18,8 +19,8 @@ from dataclasses import dataclass, field
 import torch
 
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
-from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.anatomy.labels import Tissue, tissue_at
+from mani_skill_cataract.anatomy.params import EyeParams
 from mani_skill_cataract.arrays import NumpyOps, ops_of
 
 # Tissue that is stored (and can be cut): everything solid.
@@ -143,7 +144,16 @@ class VoxelGrid:
     @property
     def static_bytes(self) -> int:
         """Memory of the runs (shared by all environments)."""
-        runs = (self.run_key, self.run_length, self.run_label, self.run_id0, self.run_open, self.col_run, self.col_k_lo, self.col_k_hi)
+        runs = (
+            self.run_key,
+            self.run_length,
+            self.run_label,
+            self.run_id0,
+            self.run_open,
+            self.col_run,
+            self.col_k_lo,
+            self.col_k_hi,
+        )
         return sum(t.numel() * t.element_size() for t in runs)
 
     def to(self, device) -> "VoxelGrid":
@@ -332,30 +342,53 @@ class VoxelGrid:
         def candidates(x, y):
             # Three intervals per column: the corneoscleral shell (and vessels on it), the iris, the lens's front.
             r = torch.sqrt(x * x + y * y)[None]
-            top = torch.maximum(
-                g.z_ca[:, None] + torch.sqrt(torch.clamp(g.R_a[:, None] ** 2 - r**2, min=0.0)),
-                torch.sqrt(torch.clamp(g.R_g[:, None] ** 2 - r**2, min=0.0)),
-            ) + VESSEL_MARGIN_M
+            top = (
+                torch.maximum(
+                    g.z_ca[:, None] + torch.sqrt(torch.clamp(g.R_a[:, None] ** 2 - r**2, min=0.0)),
+                    torch.sqrt(torch.clamp(g.R_g[:, None] ** 2 - r**2, min=0.0)),
+                )
+                + VESSEL_MARGIN_M
+            )
             top = torch.where(r > r_box + h, torch.full_like(top, z_lo), top)
             shell = torch.stack([g.inner_wall_z(r) - 2 * h, top], dim=-1)
             back = g.iris_back_z(r)
             iris_zone = (r >= g.r_pupil[:, None] - h) & (r <= g.r_iris[:, None] + h)
             iris = torch.stack([back - h, torch.where(iris_zone, back + g.t_iris[:, None] + h, back - h)], dim=-1)
             lens_top = g.lens_anterior_z(torch.minimum(r, g.r_le[:, None]))
-            lens = torch.stack([torch.full_like(r, z_lo), torch.where(r <= g.r_le[:, None] + h, lens_top + h, torch.full_like(r, z_lo))], dim=-1)
+            lens = torch.stack(
+                [
+                    torch.full_like(r, z_lo),
+                    torch.where(r <= g.r_le[:, None] + h, lens_top + h, torch.full_like(r, z_lo)),
+                ],
+                dim=-1,
+            )
             return torch.stack([shell, iris, lens], dim=-2)[0]
 
         return cls.from_columns(h, origin, (n_xy, n_xy, nz), lambda p: tissue_at(g, p), candidates, device=device)
 
 
-_TENSORS = ("origin_m", "run_key", "run_length", "run_label", "run_id0", "run_open", "col_run", "col_k_lo", "col_k_hi", "_shape_f", "key_weights")
+_TENSORS = (
+    "origin_m",
+    "run_key",
+    "run_length",
+    "run_label",
+    "run_id0",
+    "run_open",
+    "col_run",
+    "col_k_lo",
+    "col_k_hi",
+    "_shape_f",
+    "key_weights",
+)
 
 
 def _estimate_voxels(g: EyeGeometry, r_box: float, h: float) -> float:
     """Rough count of stored voxels (shell + iris + lens cap) from the profile functions, before building."""
     r = torch.linspace(0.0, r_box, 400, dtype=torch.float64)[None]
-    outer = torch.maximum(g.z_ca[:, None] + torch.sqrt(torch.clamp(g.R_a[:, None] ** 2 - r**2, min=0.0)),
-                          torch.sqrt(torch.clamp(g.R_g[:, None] ** 2 - r**2, min=0.0)))
+    outer = torch.maximum(
+        g.z_ca[:, None] + torch.sqrt(torch.clamp(g.R_a[:, None] ** 2 - r**2, min=0.0)),
+        torch.sqrt(torch.clamp(g.R_g[:, None] ** 2 - r**2, min=0.0)),
+    )
     shell = (outer - g.inner_wall_z(r)).clamp(min=0)
     iris = torch.where((r >= g.r_pupil[:, None]) & (r <= g.r_iris[:, None]), g.t_iris[:, None], torch.zeros_like(r))
     lens = torch.where(r <= g.r_le[:, None], torch.full_like(r, LENS_DEPTH_M), torch.zeros_like(r))

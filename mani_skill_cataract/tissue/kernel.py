@@ -15,6 +15,7 @@ NumPy and torch their own vectorised ones, which differ in the last bit for some
 rounding of a voxel's face, or a reach within rounding of a substep's length, may fall the other way; the tests'
 walks of cuts, turns and tears come out identical.
 """
+
 from __future__ import annotations
 
 import math
@@ -51,9 +52,14 @@ def _key(x, y, z, origin, h, shape):
 @numba.njit(cache=True, inline="always")
 def _key_off(p, r, o, origin, h, shape):
     """The voxel key of world point ``p`` (3,) moved by tool-frame offset ``o`` (3,) under rotation ``r``."""
-    return _key(p[0] + (r[0, 0] * o[0] + r[0, 1] * o[1] + r[0, 2] * o[2]),
-                p[1] + (r[1, 0] * o[0] + r[1, 1] * o[1] + r[1, 2] * o[2]),
-                p[2] + (r[2, 0] * o[0] + r[2, 1] * o[1] + r[2, 2] * o[2]), origin, h, shape)
+    return _key(
+        p[0] + (r[0, 0] * o[0] + r[0, 1] * o[1] + r[0, 2] * o[2]),
+        p[1] + (r[1, 0] * o[0] + r[1, 1] * o[1] + r[1, 2] * o[2]),
+        p[2] + (r[2, 0] * o[0] + r[2, 1] * o[1] + r[2, 2] * o[2]),
+        origin,
+        h,
+        shape,
+    )
 
 
 @numba.njit(cache=True, inline="always")
@@ -99,10 +105,46 @@ def _find(keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0
 
 
 @numba.njit(cache=True, nogil=True)
-def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt_area, edge_reach, box_lo, box_hi,
-         origin, shape, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, run_label, search_steps, last_run,
-         bits_per_env, bit_masks, removed, cut_count, torn_count, step_cut, step_torn, stress, indentation,
-         elastic_limit, probe_count, probe_offsets, probe_step, tear_offsets, clear_step):
+def step(
+    pose_before,
+    pose_after,
+    h,
+    edge,
+    lead_x,
+    lead_y,
+    corners,
+    blunt,
+    blunt_area,
+    edge_reach,
+    box_lo,
+    box_hi,
+    origin,
+    shape,
+    col_run,
+    col_k_lo,
+    col_k_hi,
+    run_key,
+    run_length,
+    run_id0,
+    run_label,
+    search_steps,
+    last_run,
+    bits_per_env,
+    bit_masks,
+    removed,
+    cut_count,
+    torn_count,
+    step_cut,
+    step_torn,
+    stress,
+    indentation,
+    elastic_limit,
+    probe_count,
+    probe_offsets,
+    probe_step,
+    tear_offsets,
+    clear_step,
+):
     """One control step of ``B`` environments, in place on the state arrays.
 
     Poses are (B, 7) float64 C-contiguous p + wxyz q of the blade tip; ``edge`` (K, 3), ``corners`` (3, 3) and ``blunt`` (M, 3) tool-frame
@@ -167,10 +209,18 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
     base = np.empty(3)
     q0, q1, q = np.empty(4), np.empty(4), np.empty(4)
     tearing = np.empty(n_blunt, np.int64)
-    patch_keys, patch_ids, patch_runs = np.empty(n_patch, np.int64), np.empty(n_patch, np.int64), np.empty(n_patch, np.int64)
+    patch_keys, patch_ids, patch_runs = (
+        np.empty(n_patch, np.int64),
+        np.empty(n_patch, np.int64),
+        np.empty(n_patch, np.int64),
+    )
     blunt_pts = np.empty((n_blunt, 3))
     n_probe = probe_offsets.shape[0]
-    probe_keys, probe_ids, probe_runs = np.empty(n_probe, np.int64), np.empty(n_probe, np.int64), np.empty(n_probe, np.int64)
+    probe_keys, probe_ids, probe_runs = (
+        np.empty(n_probe, np.int64),
+        np.empty(n_probe, np.int64),
+        np.empty(n_probe, np.int64),
+    )
     # An env's keys to look up: its sweep's cutting points, then its blunt samples.
     lookup = np.empty(substeps * n_edge + n_blunt, np.int64)
     ids, runs = np.empty_like(lookup), np.empty_like(lookup)
@@ -216,7 +266,9 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
                     lx = r[0, 0] * dx + r[1, 0] * dy + r[2, 0] * dz
                     ly = r[0, 1] * dx + r[1, 1] * dy + r[2, 1] * dz
                     lz = abs(r[0, 2] * dx + r[1, 2] * dy + r[2, 2] * dz)
-                    if not lx * lead_x[k] > ly * lead_y[k] or (lz > max(abs(lx), abs(ly)) and lz * lz > lx * lx + ly * ly):
+                    if not lx * lead_x[k] > ly * lead_y[k] or (
+                        lz > max(abs(lx), abs(ly)) and lz * lz > lx * lx + ly * ly
+                    ):
                         left = -2
                         continue
                     key = _key(cur[k, 0], cur[k, 1], cur[k, 2], origin, h, shape)
@@ -237,8 +289,21 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
             blunt_pts[m, 0], blunt_pts[m, 1], blunt_pts[m, 2] = x, y, z
             lookup[n_lookup] = _key(x, y, z, origin, h, shape)
             n_lookup += 1
-        _find(lookup, n_lookup, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps, last_run,
-              ids, runs)
+        _find(
+            lookup,
+            n_lookup,
+            nz,
+            col_run,
+            col_k_lo,
+            col_k_hi,
+            run_key,
+            run_length,
+            run_id0,
+            search_steps,
+            last_run,
+            ids,
+            runs,
+        )
         n_cut = _remove(ids, runs, n_sweep, env_bit0, bit_masks, removed, step_cut[b], run_label, cut_bits, n_cut)
         # Blunt contact: samples in intact tissue (after the cuts) indent it by their distance to free space.
         n_contact = 0
@@ -252,8 +317,21 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
             n = 4 * probe_count[label]
             for p in range(n):
                 probe_keys[p] = _key_off(blunt_pts[m], r, probe_offsets[p], origin, h, shape)
-            _find(probe_keys, n, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps, last_run,
-                  probe_ids, probe_runs)
+            _find(
+                probe_keys,
+                n,
+                nz,
+                col_run,
+                col_k_lo,
+                col_k_hi,
+                run_key,
+                run_length,
+                run_id0,
+                search_steps,
+                last_run,
+                probe_ids,
+                probe_runs,
+            )
             depth = math.inf
             for p in range(n):
                 free = probe_ids[p] < 0
@@ -266,17 +344,31 @@ def step(pose_before, pose_after, h, edge, lead_x, lead_y, corners, blunt, blunt
             load = min(depth, elastic_limit[label])
             stress[b, label] += blunt_area[m] * load
             indentation[b, label] = max(indentation[b, label], load)
-            if depth > elastic_limit[label]:  # past the elastic limit: tears
+            if depth == math.inf:  # no free space within the limit's probes: past the elastic limit, tears
                 tearing[n_contact] = m
                 n_contact += 1
         for c in range(n_contact):  # tears, once every sample has probed this step's tissue: each its patch
             m = tearing[c]
             for e in range(n_patch):
                 patch_keys[e] = _key_off(blunt_pts[m], r, tear_offsets[e], origin, h, shape)
-            _find(patch_keys, n_patch, nz, col_run, col_k_lo, col_k_hi, run_key, run_length, run_id0, search_steps,
-                  last_run, patch_ids, patch_runs)
-            n_torn = _remove(patch_ids, patch_runs, n_patch, env_bit0, bit_masks, removed, step_torn[b], run_label,
-                             torn_bits, n_torn)
+            _find(
+                patch_keys,
+                n_patch,
+                nz,
+                col_run,
+                col_k_lo,
+                col_k_hi,
+                run_key,
+                run_length,
+                run_id0,
+                search_steps,
+                last_run,
+                patch_ids,
+                patch_runs,
+            )
+            n_torn = _remove(
+                patch_ids, patch_runs, n_patch, env_bit0, bit_masks, removed, step_torn[b], run_label, torn_bits, n_torn
+            )
     for b in range(n_env):
         for label in range(cut_count.shape[1]):
             cut_count[b, label] += step_cut[b, label]

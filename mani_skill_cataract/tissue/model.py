@@ -30,6 +30,7 @@ Removed voxels no longer resist the blade. The state is batched torch on the env
 is compiled (:mod:`~mani_skill_cataract.tissue.kernel`), since array calls' per-call cost would dominate; on CUDA it
 runs batched in torch (:mod:`~mani_skill_cataract.arrays`).
 """
+
 from __future__ import annotations
 
 import math
@@ -84,7 +85,11 @@ TISSUE_LAYERS = {
 
 
 def _elastic_limit_m(thickness_m: float, modulus_pa: float | None) -> float:
-    share = 1.0 if modulus_pa is None else GLOBE_STIFFNESS_N_PER_M / (GLOBE_STIFFNESS_N_PER_M + modulus_pa * CONTACT_AREA_M2 / thickness_m)
+    share = (
+        1.0
+        if modulus_pa is None
+        else GLOBE_STIFFNESS_N_PER_M / (GLOBE_STIFFNESS_N_PER_M + modulus_pa * CONTACT_AREA_M2 / thickness_m)
+    )
     return RUPTURE_STRAIN * thickness_m / share
 
 
@@ -111,11 +116,17 @@ def check_elastic_limits(limits: dict | None) -> dict:
         try:
             label = Tissue[key] if isinstance(key, str) else Tissue(key)
         except (KeyError, ValueError):
-            raise ValueError(f"elastic_limit_m key {key!r} is not a tissue; accepted: {[t.name for t in TISSUE_LAYERS]}") from None
+            raise ValueError(
+                f"elastic_limit_m key {key!r} is not a tissue; accepted: {[t.name for t in TISSUE_LAYERS]}"
+            ) from None
         if label not in TISSUE_LAYERS:
-            raise ValueError(f"elastic_limit_m key {key!r} is not a stored tissue; accepted: {[t.name for t in TISSUE_LAYERS]}")
+            raise ValueError(
+                f"elastic_limit_m key {key!r} is not a stored tissue; accepted: {[t.name for t in TISSUE_LAYERS]}"
+            )
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"elastic_limit_m[{label.name}]={value!r} is not accepted; give an indentation depth in metres >= 0")
+            raise ValueError(
+                f"elastic_limit_m[{label.name}]={value!r} is not accepted; give an indentation depth in metres >= 0"
+            )
         out[label] = float(value)
     return out
 
@@ -143,23 +154,37 @@ class TissueModel:
     rounding (see :mod:`~mani_skill_cataract.tissue.kernel`).
     """
 
-    def __init__(self, grid: VoxelGrid, cutter: Cutter, num_envs: int, device: torch.device | str = "cpu",
-                 elastic_limit_m: dict | None = None, backend: str | None = None):
+    def __init__(
+        self,
+        grid: VoxelGrid,
+        cutter: Cutter,
+        num_envs: int,
+        device: torch.device | str = "cpu",
+        elastic_limit_m: dict | None = None,
+        backend: str | None = None,
+    ):
         self.grid = grid.to(device)
         self.num_envs = num_envs
         self.device = torch.device(device)
         self.backend = resolve_backend(self.device, backend)
         self.ops = ops_for(self.backend)
         samples = dict(cutter.cutter_samples(grid.voxel_size_m))
-        self.blunt_spacing_m = float(samples.pop("blunt_spacing_m"))  # each blunt sample stands for this squared of blade
-        self.samples = {k: torch.as_tensor(np.ascontiguousarray(v), dtype=torch.float64, device=self.device) for k, v in samples.items()}
+        self.blunt_spacing_m = float(
+            samples.pop("blunt_spacing_m")
+        )  # each blunt sample stands for this squared of blade
+        self.samples = {
+            k: torch.as_tensor(np.ascontiguousarray(v), dtype=torch.float64, device=self.device)
+            for k, v in samples.items()
+        }
         h = grid.voxel_size_m
         self.torn_voxel_area_m2 = h * h  # the torn surface each torn voxel is
         # The patch a tearing sample tears: its share of the blade's mid-plane, at the voxel size.
         n = max(1, round(self.blunt_spacing_m / h))
         u = (torch.arange(n, dtype=torch.float64, device=self.device) - (n - 1) / 2) * h
         gx, gy = torch.meshgrid(u, u, indexing="ij")
-        self.tear_offsets = torch.stack([gx.reshape(-1), gy.reshape(-1), torch.zeros(n * n, dtype=torch.float64, device=self.device)], 1)
+        self.tear_offsets = torch.stack(
+            [gx.reshape(-1), gy.reshape(-1), torch.zeros(n * n, dtype=torch.float64, device=self.device)], 1
+        )
         limits = dict(ELASTIC_LIMIT_M)
         limits.update(check_elastic_limits(elastic_limit_m))
         self.elastic_limit_m = torch.zeros(NUM_LABELS, dtype=torch.float64, device=self.device)
@@ -169,7 +194,7 @@ class TissueModel:
         # + h/2 away (to its middle): a tissue's probes go as far as that stays within its limit.
         self.probe_step_m = min(h / 2, PROBE_STEP_M)
         step = self.probe_step_m
-        count = torch.floor((self.elastic_limit_m + step / 2 - h / 2) / step)
+        count = torch.floor((self.elastic_limit_m + step / 2 - h / 2) / step + 1e-9)  # a limit on a probe: included
         self.probe_count = torch.clip(count, min=0).to(torch.int64)
         dist = torch.arange(1, max(1, int(self.probe_count.max())) + 1, dtype=torch.float64, device=self.device) * step
         dirs = torch.tensor(PROBE_DIRECTIONS, dtype=torch.float64, device=self.device)
@@ -205,19 +230,31 @@ class TissueModel:
         lo = self.grid.origin_m
         quat_coef, eye = quat_matrix_constants(dev)
         tensors = dict(
-            edge_t=self.samples["edge"].T.contiguous(), corners=self.samples["corners"],
+            edge_t=self.samples["edge"].T.contiguous(),
+            corners=self.samples["corners"],
             blunt_t=self.samples["blunt"].T.contiguous(),
-            lead_x=normal[:, 0].contiguous(), lead_y=(-normal[:, 1]).contiguous(),
-            box_lo=lo, box_hi=lo + torch.tensor(self.grid.shape, dtype=torch.float64, device=dev) * self.grid.voxel_size_m,
-            quat_coef=quat_coef, eye=eye,
+            lead_x=normal[:, 0].contiguous(),
+            lead_y=(-normal[:, 1]).contiguous(),
+            box_lo=lo,
+            box_hi=lo + torch.tensor(self.grid.shape, dtype=torch.float64, device=dev) * self.grid.voxel_size_m,
+            quat_coef=quat_coef,
+            eye=eye,
             flip=torch.tensor([[1.0], [-1.0]], dtype=torch.float64, device=dev),
             bit_masks=torch.tensor(masks, dtype=torch.int32, device=dev),
-            blunt_bit0=env * self._bits_per_env, blunt_slot0=env * NUM_LABELS,
-            blunt_area=self.samples["blunt_area"], elastic_limit=self.elastic_limit_m,
-            probe_count=self.probe_count.to(torch.float64), probe_t=self.probe_offsets.T.contiguous(),
-            probe_j=self.probe_index.to(torch.float64), tear_t=self.tear_offsets.T.contiguous(),
-            removed=self.removed.view(-1), cut_count=self.cut_count, torn_count=self.torn_count,
-            step_cut=self.step_cut, step_torn=self.step_torn, stress=self.stress_m3.view(-1),
+            blunt_bit0=env * self._bits_per_env,
+            blunt_slot0=env * NUM_LABELS,
+            blunt_area=self.samples["blunt_area"],
+            elastic_limit=self.elastic_limit_m,
+            probe_count=self.probe_count.to(torch.float64),
+            probe_t=self.probe_offsets.T.contiguous(),
+            probe_j=self.probe_index.to(torch.float64),
+            tear_t=self.tear_offsets.T.contiguous(),
+            removed=self.removed.view(-1),
+            cut_count=self.cut_count,
+            torn_count=self.torn_count,
+            step_cut=self.step_cut,
+            step_torn=self.step_torn,
+            stress=self.stress_m3.view(-1),
             indentation=self.indentation_m.view(-1),
             no_bits=torch.zeros(0, dtype=torch.int64, device=dev),
         )
@@ -228,13 +265,41 @@ class TissueModel:
             g, s = self.grid.arrays(NumpyOps), {k: v.numpy() for k, v in self.samples.items()}
             a = self._a
             self._kernel_args = (
-                self.grid.voxel_size_m, s["edge"], a["lead_x"], a["lead_y"], s["corners"], s["blunt"], s["blunt_area"],
-                self._edge_reach, a["box_lo"], a["box_hi"], g["origin_m"], np.array(self.grid.shape, dtype=np.int64),
-                g["col_run"], g["col_k_lo"], g["col_k_hi"], g["run_key"], g["run_length"], g["run_id0"], g["run_label"],
-                np.array(self.grid._steps, dtype=np.int64), self.grid._last_run, self._bits_per_env, a["bit_masks"],
-                a["removed"], a["cut_count"], a["torn_count"], a["step_cut"], a["step_torn"], self.stress_m3.numpy(),
-                self.indentation_m.numpy(), a["elastic_limit"], self.probe_count.numpy(), self.probe_offsets.numpy(),
-                self.probe_step_m, self.tear_offsets.numpy(),
+                self.grid.voxel_size_m,
+                s["edge"],
+                a["lead_x"],
+                a["lead_y"],
+                s["corners"],
+                s["blunt"],
+                s["blunt_area"],
+                self._edge_reach,
+                a["box_lo"],
+                a["box_hi"],
+                g["origin_m"],
+                np.array(self.grid.shape, dtype=np.int64),
+                g["col_run"],
+                g["col_k_lo"],
+                g["col_k_hi"],
+                g["run_key"],
+                g["run_length"],
+                g["run_id0"],
+                g["run_label"],
+                np.array(self.grid._steps, dtype=np.int64),
+                self.grid._last_run,
+                self._bits_per_env,
+                a["bit_masks"],
+                a["removed"],
+                a["cut_count"],
+                a["torn_count"],
+                a["step_cut"],
+                a["step_torn"],
+                self.stress_m3.numpy(),
+                self.indentation_m.numpy(),
+                a["elastic_limit"],
+                self.probe_count.numpy(),
+                self.probe_offsets.numpy(),
+                self.probe_step_m,
+                self.tear_offsets.numpy(),
             )
 
     def __getstate__(self) -> dict:
@@ -253,15 +318,24 @@ class TissueModel:
     # ------------------------------------------------------------------------------------------- state
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
         idx = slice(None) if env_idx is None else env_idx
-        for t in (self.removed, self.cut_count, self.torn_count, self.step_cut, self.step_torn, self.stress_m3,
-                  self.indentation_m):
+        for t in (
+            self.removed,
+            self.cut_count,
+            self.torn_count,
+            self.step_cut,
+            self.step_torn,
+            self.stress_m3,
+            self.indentation_m,
+        ):
             t[idx] = 0  # in place: the step's arrays are views of these
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The cut state, each value (num_envs, D): the removed bits as int16 halves of their words (exact in the
         float32 of ManiSkill's flat state vector) and the cumulative counts. The step's load is not state: it
         relaxes within a step."""
-        return dict(removed=self.removed.clone().view(torch.int16), cut=self.cut_count.clone(), torn=self.torn_count.clone())
+        return dict(
+            removed=self.removed.clone().view(torch.int16), cut=self.cut_count.clone(), torn=self.torn_count.clone()
+        )
 
     def load_state_dict(self, state: dict, env_idx: torch.Tensor | None = None) -> None:
         """Restore :meth:`state_dict`'s values into all envs or ``env_idx``'s; values may be unbatched (D,) for one
@@ -338,7 +412,11 @@ class TissueModel:
         reach = env_reach.max()
         corners = p[:, :, None] + a["corners"] @ quat_to_matrices(q, a["quat_coef"], a["eye"])[:, :, 1]  # (B, 2, 3, 3)
         margin = reach + h
-        near = ((ops.amax(corners, 2) >= a["box_lo"] - margin) & (ops.amin(corners, 2) <= a["box_hi"] + margin)).all(-1).any()
+        near = (
+            ((ops.amax(corners, 2) >= a["box_lo"] - margin) & (ops.amin(corners, 2) <= a["box_hi"] + margin))
+            .all(-1)
+            .any()
+        )
         reach = ops.where(near, reach, -1.0).item()  # the fast path's one host sync; -1: nowhere near
         if reach < 0:
             return
@@ -348,12 +426,16 @@ class TissueModel:
         # some differently), and holds its last pose for the rest of the batch's: so a cut does not depend on the
         # other envs of the batch. Held poses do not move: they cut nothing.
         if substeps not in self._substep_indices:
-            self._substep_indices[substeps] = ops.view(torch.arange(substeps + 1, dtype=torch.float64, device=self.device))
+            self._substep_indices[substeps] = ops.view(
+                torch.arange(substeps + 1, dtype=torch.float64, device=self.device)
+            )
         env_substeps = ops.clip(-ops.floor(-env_reach / (h / 2)), lo=1.0)  # (B,) ceil, at least one
         t = ops.clip(self._substep_indices[substeps][None] / env_substeps[:, None], hi=1.0)  # (B, S+1)
         weights = ops.stack([1 - t, t], 1)[..., None]  # (B, 2, S+1, 1)
         t = t[:, :, None, None]
-        rot = quat_to_matrices(slerp(ops, q, dot, half_turn, weights, a["flip"]), a["quat_coef"], a["eye"])  # (B, S+1, 2, 3, 3)
+        rot = quat_to_matrices(
+            slerp(ops, q, dot, half_turn, weights, a["flip"]), a["quat_coef"], a["eye"]
+        )  # (B, S+1, 2, 3, 3)
         # Points as columns (..., 3, K): the arithmetic runs along the edge, not in loops of 3.
         pts = (p[:, :1, :, None] + t * shift) + rot[:, :, 0] @ a["edge_t"]  # (B, S+1, 3, K)
         s1, k = pts.shape[1], pts.shape[3]
@@ -407,7 +489,7 @@ class TissueModel:
             slot = env * NUM_LABELS + lab
             ops.index_add(a["stress"], slot, ops.take(a["blunt_area"], contact % m) * ops.minimum(depth, limit))
             ops.index_max(a["indentation"], slot, ops.minimum(depth, limit))
-            tear = ops.flatnonzero(depth > limit)
+            tear = ops.flatnonzero(depth == math.inf)  # no free space within the limit's probes
             if len(tear):  # each tearing sample tears its patch of the blade's plane
                 tenv = ops.take(env, tear)
                 patch = ops.take(pts, tear)[:, :, None] + rot[:, -1, 0][tenv] @ a["tear_t"]  # (T, 3, Q)

@@ -1,4 +1,5 @@
 """Voxel grids are built once per eye and voxel size, and kept on disk (a build takes seconds to minutes)."""
+
 from __future__ import annotations
 
 import os
@@ -16,7 +17,9 @@ from mani_skill_cataract.tissue.visual import TILES, tile_mesh
 FORMAT = 1  # bump when the grid's construction changes, so stale caches are rebuilt
 
 
-def grid_for_eye(params: EyeParams, voxel_size_m: float, device="cpu", root: Path | None = None, cache: bool = True) -> VoxelGrid:
+def grid_for_eye(
+    params: EyeParams, voxel_size_m: float, device="cpu", root: Path | None = None, cache: bool = True
+) -> VoxelGrid:
     """The eye's voxel grid, from the cache or built (and cached, written atomically, unless ``cache`` is False:
     randomised eyes, one per episode, would fill the disk)."""
     h = check_voxel_size(voxel_size_m)
@@ -32,8 +35,18 @@ def grid_for_eye(params: EyeParams, voxel_size_m: float, device="cpu", root: Pat
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f"{key}-", suffix=".tmp", dir=path.parent)
     os.close(fd)
-    torch.save(dict(h=h, origin=grid.origin_m, shape=list(grid.shape), key=grid.run_key, length=grid.run_length,
-                    label=grid.run_label, id0=grid.run_id0), tmp)
+    torch.save(
+        dict(
+            h=h,
+            origin=grid.origin_m,
+            shape=list(grid.shape),
+            key=grid.run_key,
+            length=grid.run_length,
+            label=grid.run_label,
+            id0=grid.run_id0,
+        ),
+        tmp,
+    )
     os.replace(tmp, path)
     return grid.to(device)
 

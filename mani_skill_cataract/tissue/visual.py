@@ -7,6 +7,7 @@ white of cut stroma, the dark red of bleeding limbus, sclera or vessels, the bro
 of a cut lens. A texture upload costs a fraction of a millisecond; on the CPU renderer a tile is drawn only once
 it holds wound (so an untouched eye costs nothing to draw), on the GPU all tiles are always drawn.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,18 +23,39 @@ TEXELS_PER_TILE = 64
 LIFT_M = 3e-6
 WOUND_RGBA = np.zeros((256, 4), dtype=np.uint8)  # by tissue label; alpha 0 = not drawn
 for _t, _c in {
-    Tissue.CORNEA_EPITHELIUM: (235, 235, 225), Tissue.CORNEA_BOWMAN: (235, 235, 225),
-    Tissue.CORNEA_STROMA: (225, 225, 215), Tissue.CORNEA_ENDOTHELIUM: (210, 210, 205),
-    Tissue.LIMBUS: (150, 25, 25), Tissue.SCLERA: (140, 15, 15), Tissue.VEIN: (110, 5, 10), Tissue.ARTERY: (170, 10, 10),
-    Tissue.IRIS: (70, 35, 15), Tissue.LENS_CAPSULE: (245, 245, 245), Tissue.LENS: (240, 240, 235),
+    Tissue.CORNEA_EPITHELIUM: (235, 235, 225),
+    Tissue.CORNEA_BOWMAN: (235, 235, 225),
+    Tissue.CORNEA_STROMA: (225, 225, 215),
+    Tissue.CORNEA_ENDOTHELIUM: (210, 210, 205),
+    Tissue.LIMBUS: (150, 25, 25),
+    Tissue.SCLERA: (140, 15, 15),
+    Tissue.VEIN: (110, 5, 10),
+    Tissue.ARTERY: (170, 10, 10),
+    Tissue.IRIS: (70, 35, 15),
+    Tissue.LENS_CAPSULE: (245, 245, 245),
+    Tissue.LENS: (240, 240, 235),
     Tissue.OPTIC_NERVE: (230, 210, 180),
 }.items():
     WOUND_RGBA[int(_t)] = (*_c, 255)
 # When voxels of several tissues lie under one texel, the one drawn is the most telling: blood over the rest.
 PRIORITY = np.zeros(256, dtype=np.uint8)
-for _rank, _t in enumerate([Tissue.LENS, Tissue.LENS_CAPSULE, Tissue.IRIS, Tissue.CORNEA_ENDOTHELIUM, Tissue.CORNEA_STROMA,
-                            Tissue.CORNEA_BOWMAN, Tissue.CORNEA_EPITHELIUM, Tissue.OPTIC_NERVE, Tissue.SCLERA,
-                            Tissue.LIMBUS, Tissue.VEIN, Tissue.ARTERY], start=1):
+for _rank, _t in enumerate(
+    [
+        Tissue.LENS,
+        Tissue.LENS_CAPSULE,
+        Tissue.IRIS,
+        Tissue.CORNEA_ENDOTHELIUM,
+        Tissue.CORNEA_STROMA,
+        Tissue.CORNEA_BOWMAN,
+        Tissue.CORNEA_EPITHELIUM,
+        Tissue.OPTIC_NERVE,
+        Tissue.SCLERA,
+        Tissue.LIMBUS,
+        Tissue.VEIN,
+        Tissue.ARTERY,
+    ],
+    start=1,
+):
     PRIORITY[int(_t)] = _rank
 
 
@@ -107,4 +129,3 @@ class WoundPainter:
         self.images[env, ti, tj, row, col] = WOUND_RGBA[labels]
         self.rank[env, ti, tj, row, col] = rank
         return set(zip(ti.tolist(), tj.tolist()))
-

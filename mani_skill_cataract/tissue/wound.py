@@ -40,6 +40,7 @@ per tissue are the model's ``cut_count + torn_count``; they are not repeated her
 Everything is batched torch except the connected-components step, which runs on the CPU with
 :func:`scipy.ndimage.label` over a dense box of each environment's internal-opening columns.
 """
+
 from __future__ import annotations
 
 import functools
@@ -93,7 +94,9 @@ def count_openings(columns: np.ndarray, voxel_size_m: float) -> int:
     box = np.zeros(tuple(int(n) for n in local.max(0) + 2), dtype=bool)
     box[local[:, 0], local[:, 1]] = True
     eight = np.ones((3, 3), dtype=bool)
-    labels, n = ndimage.label(ndimage.binary_dilation(box, eight, iterations=math.ceil(PERFORATION_GAP_VOXELS / 2)), structure=eight)
+    labels, n = ndimage.label(
+        ndimage.binary_dilation(box, eight, iterations=math.ceil(PERFORATION_GAP_VOXELS / 2)), structure=eight
+    )
     sizes = np.bincount(labels[box], minlength=n + 1)[1:]  # each opening's own columns, not the dilation's
     min_columns = max(1, math.ceil(MIN_PERFORATION_AREA_M2 / voxel_size_m**2 - 1e-9))
     return int((sizes >= min_columns).sum())
@@ -107,7 +110,9 @@ def _is_cornea(device: torch.device) -> torch.Tensor:
     return table
 
 
-def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+def surface_voxels(
+    model: TissueModel, env: torch.Tensor, ids: torch.Tensor
+) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Of removed voxels ``(env, ids)``: the corneal ones at the external and at the internal surface.
 
     Returns ``{"external": (env, ijk), "internal": (env, ijk)}`` (int64; ijk (N, 3) voxel indices), torch tensors or
@@ -124,7 +129,10 @@ def surface_voxels(model: TissueModel, env: torch.Tensor, ids: torch.Tensor) -> 
     is_open = a["run_open"][run]
     top = (offset == ops.astype(a["run_length"][run], ops.int64) - 1) & ((is_open & OPEN_ABOVE) > 0)
     bottom = (offset == 0) & ((is_open & OPEN_BELOW) > 0)
-    return {name: (env[sel], grid.key_indices(key[sel])) for name, sel in (("external", cornea & top), ("internal", cornea & bottom))}
+    return {
+        name: (env[sel], grid.key_indices(key[sel]))
+        for name, sel in (("external", cornea & top), ("internal", cornea & bottom))
+    }
 
 
 def measure_opening(grid, name: str, env: torch.Tensor, ijk: torch.Tensor, num_rows: int) -> dict[str, torch.Tensor]:
@@ -146,7 +154,9 @@ def measure_opening(grid, name: str, env: torch.Tensor, ijk: torch.Tensor, num_r
             for b in np.nonzero(np.diff(bounds))[0]:
                 # The posterior surface is a height field over the columns: count components of its columns.
                 perforations[b] = count_openings(ijk_np[bounds[b] : bounds[b + 1], :2], h)
-        out["internal_perforations"] = perforations if ops is NumpyOps else torch.from_numpy(perforations).to(env.device)
+        out["internal_perforations"] = (
+            perforations if ops is NumpyOps else torch.from_numpy(perforations).to(env.device)
+        )
     return out
 
 
@@ -156,7 +166,9 @@ def tunnel_length(external_center_m: torch.Tensor, internal_center_m: torch.Tens
     return ops.astype(ops.norm(external_center_m - internal_center_m), ops.float32)
 
 
-def measure_openings(grid, surface: dict[str, tuple[torch.Tensor, torch.Tensor]], num_rows: int) -> dict[str, torch.Tensor]:
+def measure_openings(
+    grid, surface: dict[str, tuple[torch.Tensor, torch.Tensor]], num_rows: int
+) -> dict[str, torch.Tensor]:
     """The wound's measures (module docstring) of ``num_rows`` environments from their surface voxels.
 
     ``surface`` is :func:`surface_voxels`' output with ``env`` holding row indices 0..num_rows-1 (any order),

@@ -5,6 +5,7 @@
 The output is deterministic; ``tests/test_assets.py`` regenerates it and compares it byte for byte with
 the committed files. ``MANIFEST.json`` (written last) lists every file with its SHA-256.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -25,6 +25,7 @@ blade-tissue interaction). Every link has a nominal inertial (0.01 kg, 1e-6 kg m
 at the blade tip, so that turning the tool about its tip exerts no reaction on the translation joints: the
 hand-held tool is position driven and should behave kinematically.
 """
+
 from __future__ import annotations
 
 import math
@@ -84,7 +85,9 @@ def blade_plate_mesh(blade: BladeGeometry) -> trimesh.Trimesh:
     Rl, Rr = (xr, hw, 0.0), (xr, -hw, 0.0)
     Jt, Ct, Jb, Cb = (xj, 0.0, h0), (xr, 0.0, h0), (xj, 0.0, -h0), (xr, 0.0, -h0)
     top = [(T, Sl, Jt), (T, Jt, Sr), (Sl, Rl, Ct), (Sl, Ct, Jt), (Sr, Ct, Rr), (Sr, Jt, Ct)]
-    bottom = [(a, c, b) for (a, b, c) in [(T, Sl, Jb), (T, Jb, Sr), (Sl, Rl, Cb), (Sl, Cb, Jb), (Sr, Cb, Rr), (Sr, Jb, Cb)]]
+    bottom = [
+        (a, c, b) for (a, b, c) in [(T, Sl, Jb), (T, Jb, Sr), (Sl, Rl, Cb), (Sl, Cb, Jb), (Sr, Cb, Rr), (Sr, Jb, Cb)]
+    ]
     back = [(Rl, Rr, Ct), (Rl, Cb, Rr)]
     triangles = np.array(top + bottom + back, dtype=np.float64)
     # One vertex per face corner: flat shading, so each bevel facet reflects as a plane.
@@ -194,5 +197,3 @@ def write_keratome_assets(out_dir: pathlib.Path) -> list[pathlib.Path]:
         path.write_bytes(files[name])
         written.append(path)
     return written
-
-

@@ -21,6 +21,7 @@ where the neck is attached, is not bevelled). With ``bevel_width_m`` equal to ha
 section of the body behind the shoulders is a flat diamond, thickest on the centre line, and the top face is
 made of four planes (the "roof" the mesh in ``assets.py`` reproduces exactly).
 """
+
 from __future__ import annotations
 
 import math
@@ -214,8 +215,12 @@ class BladeGeometry:
         shaft = cap.p0 + ts[:, None] * (cap.p1 - cap.p0)
         shaft_area = np.full(n_shaft, 2 * cap.radius_m * np.linalg.norm(cap.p1 - cap.p0) / n_shaft)
         return dict(
-            edge=edge, edge_normal=edge_normal, corners=np.stack([edges[0, 0], edges[0, 1], edges[1, 1]]),
-            blunt=np.concatenate([plate, shaft]), blunt_area=np.concatenate([plate_area, shaft_area]), blunt_spacing_m=s,
+            edge=edge,
+            edge_normal=edge_normal,
+            corners=np.stack([edges[0, 0], edges[0, 1], edges[1, 1]]),
+            blunt=np.concatenate([plate, shaft]),
+            blunt_area=np.concatenate([plate_area, shaft_area]),
+            blunt_spacing_m=s,
         )
 
     def blade_half_thickness_at(self, x: ArrayLike, y: ArrayLike) -> ArrayLike:

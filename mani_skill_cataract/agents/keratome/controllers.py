@@ -20,6 +20,7 @@ Only delta control in the root frame is implemented (``use_delta=True``, frame `
 ``root_translation:root_aligned_body_rotation``), with ``use_target`` as in ManiSkill (False by default: deltas
 are taken from the measured tip pose).
 """
+
 from __future__ import annotations
 
 import math
@@ -28,7 +29,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from gymnasium import spaces
-
 from mani_skill.agents.controllers.base_controller import BaseController
 from mani_skill.agents.controllers.pd_ee_pose import (
     PDEEPosController,
@@ -137,7 +137,10 @@ class _FloatingChainIK:
         # float64 for the geometry: an identity command gives back the joints to ~1e-12.
         q0 = self._start_qpos.to(torch.float64)
         if self.config.use_target:
-            pos, rot = self._target_pose.p.to(torch.float64), quat_to_matrices(self._target_pose.q.to(torch.float64))[:, 0]
+            pos, rot = (
+                self._target_pose.p.to(torch.float64),
+                quat_to_matrices(self._target_pose.q.to(torch.float64))[:, 0],
+            )
         else:
             # The measured tip pose is the chain's forward kinematics of its joints: no link pose read (the
             # ManiSkill Pose arithmetic of one costs more than all of this step).
@@ -196,7 +199,9 @@ class KeratomeAffineController(KeratomeEEPoseController):
 
     def _pos_limit(self, device) -> torch.Tensor:
         if getattr(self, "_pos_limit_t", None) is None or self._pos_limit_t.device != device:
-            self._pos_limit_t = torch.tensor(np.broadcast_to(self.config.pos_upper, 3).copy(), dtype=torch.float64, device=device)
+            self._pos_limit_t = torch.tensor(
+                np.broadcast_to(self.config.pos_upper, 3).copy(), dtype=torch.float64, device=device
+            )
         return self._pos_limit_t
 
     def _initialize_action_space(self):

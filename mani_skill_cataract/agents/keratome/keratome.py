@@ -19,6 +19,7 @@ Registered uids: ``keratome`` (2.75 mm blade), ``keratome_2.4mm``, ``keratome_2.
 A normalised +1 moves or turns the positive way in every mode. Joint targets are clipped to the workspace box
 ``WORKSPACE_LOW_M``/``WORKSPACE_HIGH_M`` and the rotation ranges.
 """
+
 from __future__ import annotations
 
 import math
@@ -26,7 +27,6 @@ import math
 import numpy as np
 import sapien
 import torch
-
 from mani_skill.agents.base_agent import BaseAgent, Keyframe
 from mani_skill.agents.controllers import PDJointPosControllerConfig
 from mani_skill.agents.registration import register_agent
@@ -159,7 +159,9 @@ class Keratome(BaseAgent):
         if self.scene.gpu_sim_enabled:
             return self.tcp.pose.raw_pose
         poses = [obj.entity_pose for obj in self.tcp._objs]
-        return torch.from_numpy(np.stack([np.concatenate([pose.p, pose.q]) for pose in poses]).astype(np.float32, copy=False))
+        return torch.from_numpy(
+            np.stack([np.concatenate([pose.p, pose.q]) for pose in poses]).astype(np.float32, copy=False)
+        )
 
     @property
     def tcp_pos(self) -> torch.Tensor:
