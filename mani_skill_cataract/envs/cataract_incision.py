@@ -72,7 +72,6 @@ import warnings
 from types import MappingProxyType
 from typing import Any, Mapping
 
-import gymnasium as gym
 import numpy as np
 import sapien
 import torch
@@ -97,6 +96,7 @@ from mani_skill_cataract.anatomy.meshes import (
     STAGES,
 )
 from mani_skill_cataract.arrays import NumpyOps, ops_for_device, state_rows
+from mani_skill_cataract.envs.compat import BaseEnvFixes
 from mani_skill_cataract.paths import EYE_ASSET_DIR
 from mani_skill_cataract.rendering import select_render_backend
 from mani_skill_cataract.reward import RewardParams
@@ -166,7 +166,7 @@ def _needs_rendering(obs_mode: str | None) -> bool:
 @register_env(
     "CataractIncision-v1", max_episode_steps=200, technique_rules=TechniqueRules().to_dict(), **DEFAULT_REWARD
 )
-class CataractIncisionEnv(BaseEnv):
+class CataractIncisionEnv(BaseEnvFixes, BaseEnv):
     """Cataract-surgery incision with a keratome (see the module docstring for arguments and frames)."""
 
     SUPPORTED_ROBOTS = ["keratome", "keratome_2.4mm", "keratome_2.2mm"]
@@ -607,12 +607,6 @@ class CataractIncisionEnv(BaseEnv):
                 self._pose_cache[key] = value
         return value
 
-    def get_info(self) -> dict:
-        info = super().get_info()
-        if not self.gpu_sim_enabled:  # ManiSkill hands out its in-place step counter there: a kept info would change
-            info["elapsed_steps"] = info["elapsed_steps"].clone()
-        return info
-
     def evaluate(self) -> dict:
         if self.tissue is None:
             return dict()
@@ -873,9 +867,7 @@ class CataractIncisionEnv(BaseEnv):
                 self._unpainted.append((torch.as_tensor(env), torch.as_tensor(ids)))
 
     def get_state_dict(self):
-        # Without dynamic actors ManiSkill returns an empty "actors" group, which trajectory files drop (and
-        # replay then misses): leave it out.
-        state = {k: v for k, v in super().get_state_dict().items() if not (isinstance(v, dict) and not v)}
+        state = super().get_state_dict()
         if self.tissue is not None:
             state["tissue"] = self.tissue.state_dict()
             # Per-episode task state: the surgeon's target (drawn at reset, which replays skip) and what the
@@ -913,61 +905,11 @@ class CataractIncisionEnv(BaseEnv):
                 torch.as_tensor(task["chamber_depth_m"], device=self.device).reshape(-1).to(torch.float32)
             )
 
-    def set_state(self, state, env_idx: torch.Tensor | None = None):
-        """Set the state from get_state()'s flat vector, tissue included.
-
-        ManiSkill's own version only reads actors and articulations (and fails in a scene without dynamic
-        actors, like this one); this one unflattens along the layout of the state dict itself.
-        """
-        state = torch.as_tensor(state, device=self.device)
-        state = state[None] if state.dim() == 1 else state
-        start = 0
-
-        def unflatten(template: dict) -> dict:
-            nonlocal start
-            out = {}
-            for key, value in template.items():
-                if isinstance(value, dict):
-                    out[key] = unflatten(value)
-                else:
-                    size = value.shape[-1]
-                    out[key] = state[:, start : start + size]
-                    start += size
-            return out
-
-        state_dict = unflatten(self._init_raw_state)
-        if start != state.shape[-1]:
-            raise ValueError(f"state has {state.shape[-1]} values per env; this env's state has {start}")
-        self.set_state_dict(state_dict, env_idx)
-
     def reset(self, seed=None, options=None):
-        if seed is not None:
-            # gymnasium's contract (check_env, env.np_random): a seeded reset seeds np_random. BaseEnv.reset
-            # keeps its own RNGs and never calls gym.Env.reset.
-            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(int(np.ravel(seed)[0]))
         return self._holding_tool_state(super().reset, seed=seed, options=options)
 
     def step(self, action):
-        if action is not None and not isinstance(action, dict):
-            values = torch.as_tensor(action)
-            self._check_action_shape(tuple(values.shape))
-            if values.is_floating_point() and not torch.isfinite(values).all():
-                raise ValueError(f"action contains NaN or infinite values: {action}")
         return self._holding_tool_state(super().step, action)
-
-    def _check_action_shape(self, shape: tuple) -> None:
-        """A ``ValueError`` for an action that is not one per env (or one unbatched, for one env): ManiSkill checks
-        the shape only with an ``assert`` deep in its controller, which ``python -O`` removes."""
-        single = tuple(self._orig_single_action_space.shape)
-        accepted = [(self.num_envs, *single)] + ([single] if self.num_envs == 1 else [])
-        if shape not in accepted:
-            hint = (
-                "; affine takes its 3x4 matrix [R | t] row-major as 12 numbers" if self.control_mode == "affine" else ""
-            )
-            raise ValueError(
-                f"action of shape {shape} does not fit control_mode={self.control_mode!r} with num_envs={self.num_envs}: "
-                f"expected {' or '.join(str(a) for a in accepted)}{hint}"
-            )
 
     def _holding_tool_state(self, call, *args, **kwargs):
         """``call`` with what depends on the tool's pose computed at most once per pose (see :meth:`_per_pose`)."""
