@@ -289,21 +289,8 @@ def step(
             blunt_pts[m, 0], blunt_pts[m, 1], blunt_pts[m, 2] = x, y, z
             lookup[n_lookup] = _key(x, y, z, origin, h, shape)
             n_lookup += 1
-        _find(
-            lookup,
-            n_lookup,
-            nz,
-            col_run,
-            col_k_lo,
-            col_k_hi,
-            run_key,
-            run_length,
-            run_id0,
-            search_steps,
-            last_run,
-            ids,
-            runs,
-        )
+        _find(lookup, n_lookup, nz, col_run, col_k_lo, col_k_hi, run_key,
+              run_length, run_id0, search_steps, last_run, ids, runs)  # fmt: skip
         n_cut = _remove(ids, runs, n_sweep, env_bit0, bit_masks, removed, step_cut[b], run_label, cut_bits, n_cut)
         # Blunt contact: samples in intact tissue (after the cuts) indent it by their distance to free space.
         n_contact = 0
@@ -317,21 +304,8 @@ def step(
             n = 4 * probe_count[label]
             for p in range(n):
                 probe_keys[p] = _key_off(blunt_pts[m], r, probe_offsets[p], origin, h, shape)
-            _find(
-                probe_keys,
-                n,
-                nz,
-                col_run,
-                col_k_lo,
-                col_k_hi,
-                run_key,
-                run_length,
-                run_id0,
-                search_steps,
-                last_run,
-                probe_ids,
-                probe_runs,
-            )
+            _find(probe_keys, n, nz, col_run, col_k_lo, col_k_hi, run_key,
+                  run_length, run_id0, search_steps, last_run, probe_ids, probe_runs)  # fmt: skip
             depth = math.inf
             for p in range(n):
                 free = probe_ids[p] < 0
@@ -351,21 +325,8 @@ def step(
             m = tearing[c]
             for e in range(n_patch):
                 patch_keys[e] = _key_off(blunt_pts[m], r, tear_offsets[e], origin, h, shape)
-            _find(
-                patch_keys,
-                n_patch,
-                nz,
-                col_run,
-                col_k_lo,
-                col_k_hi,
-                run_key,
-                run_length,
-                run_id0,
-                search_steps,
-                last_run,
-                patch_ids,
-                patch_runs,
-            )
+            _find(patch_keys, n_patch, nz, col_run, col_k_lo, col_k_hi, run_key,
+                  run_length, run_id0, search_steps, last_run, patch_ids, patch_runs)  # fmt: skip
             n_torn = _remove(
                 patch_ids, patch_runs, n_patch, env_bit0, bit_masks, removed, step_torn[b], run_label, torn_bits, n_torn
             )
