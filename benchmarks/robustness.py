@@ -69,14 +69,15 @@ def make_env(args: Args, stage: str):
     )
 
 
-def outcome(info: dict, terminated: bool) -> str:
+def outcome(info: dict, truncated: bool) -> str:
     """'success', or the reason an episode fell short."""
     if bool(info["success"]):
         return "success"
     flags = [f for f in TECHNIQUE_FLAGS if bool(info[f"technique_{f}"])]
     if bool(info["fail"]):
         return "fail" + (f" ({', '.join(flags)})" if flags else " (wrong tissue)")
-    return ", ".join(flags) if flags else ("not ended" if not terminated else "timeout")
+    # Neither success nor failure: the time limit, or (the surgeon holding still after a flag) not ended.
+    return ", ".join(flags) if flags else ("timeout" if truncated else "not ended")
 
 
 def tremor_rows(args: Args) -> list[dict]:
@@ -97,7 +98,7 @@ def tremor_rows(args: Args) -> list[dict]:
                         seed=seed,
                     )
                     r = run_episode(env, seed=seed, params=params)
-                    reasons[outcome(r["info"], bool(r["terminated"][0]))] += 1
+                    reasons[outcome(r["info"], bool(r["truncated"][0]))] += 1
                 rows.append(
                     dict(
                         test="tremor",
@@ -159,15 +160,15 @@ def bc_row(args: Args) -> dict:
     reasons = Counter()
     for i in range(args.bc_episodes):
         obs, info = env.reset(seed=args.seed + 20_000 + i)
-        terminated = False
+        truncated = False
         for _ in range(u.spec.max_episode_steps or 200):
             with torch.no_grad():
                 action = net((state_obs(obs) - mean) / std).clamp(-1, 1)
             obs, _, term, trunc, info = env.step(action)
-            terminated = bool(term)
+            truncated = bool(trunc)
             if bool(term | trunc):
                 break
-        reasons[outcome(info, terminated)] += 1
+        reasons[outcome(info, truncated)] += 1
     env.close()
     row = dict(
         test=f"bc ({args.bc_demos} demos, {len(x)} transitions, loss {float(loss):.1e})",
