@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Literal
 
 import gymnasium as gym
-import numpy as np
 import torch
 import tyro
 
@@ -212,5 +211,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    np.set_printoptions(precision=3)
     main(tyro.cli(Args))

@@ -623,7 +623,7 @@ class CataractIncisionEnv(BaseEnvFixes, BaseEnv):
             opened if self.stage == "low_poly" else opened & (v(self.edge_to_eye_distance()) > 0)
         )  # high: withdrawn too
         target = ops.copy(v(self._target))
-        torn_area = ops.astype(counts[1].sum(1), ops.float64) * t.torn_voxel_area_m2  # m^2 (TissueModel.torn_area_m2)
+        torn_area = t.torn_area_of(counts[1])  # m^2
         fail = wrong | flags[self._terminal_flags].any(0)
         if self.stage == "high_poly":
             fail = fail | self.technique_rules.gross_tear(torn_area)
@@ -838,7 +838,7 @@ class CataractIncisionEnv(BaseEnvFixes, BaseEnv):
             tip_in_cornea=in_cornea,
             perforations=w["internal_perforations"],
             chamber_depth_m=chamber_depth,
-            torn_area_m2=ops.astype(v(t.torn_count).sum(1), ops.float64) * t.torn_voxel_area_m2,
+            torn_area_m2=t.torn_area_of(v(t.torn_count)),
         )
         flags = v(self._flags)
         new_flags[...] = now & ~flags

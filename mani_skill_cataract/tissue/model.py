@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.labels import Tissue
-from mani_skill_cataract.arrays import NumpyOps, ops_for, resolve_backend, state_rows
+from mani_skill_cataract.arrays import NumpyOps, ops_for, ops_of, resolve_backend, state_rows
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 from mani_skill_cataract.tissue import kernel
 from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
@@ -352,7 +352,12 @@ class TissueModel:
     def torn_area_m2(self) -> torch.Tensor:
         """(num_envs,) area (m^2) of the tissue torn so far: each torn voxel is ``voxel_size**2`` of torn surface (a
         tear removes the patch of the blade's plane that was overloaded)."""
-        return self.torn_count.sum(1).to(torch.float64) * self.torn_voxel_area_m2
+        return self.torn_area_of(self.torn_count)
+
+    def torn_area_of(self, torn_count):
+        """(B,) float64 torn area (m^2) of (B, labels) torn counts, torch or NumPy (the env's views of them)."""
+        ops = ops_of(torn_count)
+        return ops.astype(torn_count.sum(1), ops.float64) * self.torn_voxel_area_m2
 
     def is_removed(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         words = self.removed[env, ids >> 5]
