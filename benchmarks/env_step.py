@@ -2,9 +2,9 @@
 
     python benchmarks/env_step.py [--steps 15] [--rounds 20] [--obs-modes state rgb] [--sensor-size 128]
 
-The bare scene ("BareKeratomeScene-v0", defined here) is the same task with the same keratome, cameras,
-lighting and drape (the dark field around the eye) but no eye, all with the tissue model off: what SAPIEN does on this machine for these
-cameras. A second baseline, "EmptyKeratomeScene-v0", drops the drape as well, so the frames are empty apart
+The bare scene ("BareKeratomeScene-v0", defined here) is the task's scene (CataractScene-v1: no tissue model) with
+the same keratome, cameras, lighting and drape (the dark field around the eye) but no eye: what SAPIEN does on this
+machine for these cameras. A second baseline, "EmptyKeratomeScene-v0", drops the drape as well, so the frames are empty apart
 from the tool; it shows what filling the frame costs a software rasteriser whatever is drawn.
 
 The complete task ("task ...": the env's defaults, tissue model at 0.05 mm, dense reward, technique rules in
@@ -13,8 +13,8 @@ cut a whole incision (approach, tunnel, chamber entry, withdrawal) and start aga
 
 Shared machines are noisy, so the environments are stepped in turns, round after round, and each figure is
 the median over rounds of the per-round ratio (all environments of a round ran within seconds of each other).
-Goals: issue 2, with rgb, low poly >= 0.8 and high poly >= 0.5 of the bare scene; issue 4, the complete task
->= 0.7 of the bare scene with state obs and >= 0.8 with rgb.
+Goals: the scenes with rgb, low poly >= 0.8 and high poly >= 0.5 of the bare scene; the complete task >= 0.7 of
+the bare scene with state obs and >= 0.8 with rgb.
 """
 
 from __future__ import annotations
@@ -29,26 +29,30 @@ from mani_skill.utils.registration import register_env
 
 import mani_skill_cataract  # noqa: F401  (registers the task)
 from mani_skill_cataract.anatomy import Eye
-from mani_skill_cataract.envs.cataract_incision import CataractIncisionEnv
+from mani_skill_cataract.envs.cataract_scene import CataractSceneEnv
+from mani_skill_cataract.envs.eye_scene import EyeSceneBuilder
 from mani_skill_cataract.surgeons import ReferenceSurgeon
 
 
 @register_env("BareKeratomeScene-v0", max_episode_steps=200)
-class BareKeratomeScene(CataractIncisionEnv):
+class BareKeratomeScene(CataractSceneEnv):
     """The task's scene without the eye (the eye's geometry still feeds the proximity observation)."""
 
     def _load_scene(self, options: dict):
         self.eye = Eye([self.default_eye_params] * self.num_envs, device=self.device)
-        self.eye_parts = {}
-        self.drape = self._build_drape()
+        self.eye_scene = EyeSceneBuilder(self, self.eye.params, self.stage)
+        self.eye_scene.scene_objects = self._objects()
+
+    def _objects(self) -> dict:
+        return dict(drape=self.eye_scene.build_drape())
 
 
 @register_env("EmptyKeratomeScene-v0", max_episode_steps=200)
 class EmptyKeratomeScene(BareKeratomeScene):
     """Only the keratome in front of the cameras."""
 
-    def _build_drape(self):
-        return None
+    def _objects(self) -> dict:
+        return {}
 
 
 class Driver:
@@ -91,15 +95,14 @@ def main() -> None:
     args = parser.parse_args()
 
     rng = np.random.default_rng(0)
-    # The scenes alone have the tissue model off (benchmarks/tissue_step.py measures what it adds); the complete
+    # The scenes alone have no tissue model (benchmarks/tissue_step.py measures what it adds); the complete
     # task is the env's defaults: tissue at 0.05 mm, dense reward, technique rules (high poly).
-    scene = dict(voxel_size_m=None)
     task = dict(id="CataractIncision-v1", reward_mode="dense")
     variants = {
-        "empty (tool only)": dict(id="EmptyKeratomeScene-v0", **scene),
-        "bare (no eye)": dict(id="BareKeratomeScene-v0", **scene),
-        "low_poly": dict(id="CataractIncision-v1", stage="low_poly", **scene),
-        "high_poly": dict(id="CataractIncision-v1", stage="high_poly", **scene),
+        "empty (tool only)": dict(id="EmptyKeratomeScene-v0"),
+        "bare (no eye)": dict(id="BareKeratomeScene-v0"),
+        "low_poly": dict(id="CataractScene-v1", stage="low_poly"),
+        "high_poly": dict(id="CataractScene-v1", stage="high_poly"),
         "task low_poly, random": dict(task, stage="low_poly"),
         "task high_poly, random": dict(task, stage="high_poly"),
         "task low_poly, surgeon": dict(task, stage="low_poly", surgeon=True),

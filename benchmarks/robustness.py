@@ -31,8 +31,8 @@ import torch
 import tyro
 
 import mani_skill_cataract  # noqa: F401  (registers the env)
+from mani_skill_cataract.incision.technique import TECHNIQUE_FLAGS
 from mani_skill_cataract.surgeons.reference import CONTROL_MODE, ENV_ID, ReferenceSurgeon, SurgeonParams, run_episode
-from mani_skill_cataract.technique import TECHNIQUE_FLAGS
 
 
 @dataclass

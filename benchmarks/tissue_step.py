@@ -9,7 +9,7 @@ For each voxel size it reports:
 - the grid's build time (``grid_for_eye``), and whether it came from the cache (``$MANI_SKILL_CATARACT_CACHE``
   or ~/.cache/mani_skill_cataract): a first build at 0.01 mm takes minutes, a cached one under a second;
 - env.step throughput during a realistic incision, as a ratio to the same env with the model off
-  (``voxel_size_m=None``), measured in the same run: obs_mode="state", render_backend="none", reward_mode="none",
+  (``CataractScene-v1``), measured in the same run: obs_mode="state", render_backend="none", reward_mode="none",
   control_mode="pd_ee_delta_pose", one env. The tip starts 0.3 mm outside the temporal limbus, blade pointing
   at the axis and pitched 25 deg, and moves along the blade at full speed (0.2 mm/step) for ``--cut-steps``
   steps (through the cornea), then back out as many steps. Only env.step calls are timed;
@@ -27,7 +27,7 @@ so 1.10 = the model adds 10 %). On the CPU the model's step is compiled (``Tissu
 the default there); ``--backend numpy`` or ``torch`` measures the batched step instead (the one CUDA runs). The
 task's own per-step work is many small torch ops: on a busy machine torch's intra-op threads can stall on each
 other and multiply its time; ``--torch-threads 1`` shows the cost without that (the threads in use are
-printed). Goals (issue 3): at the default 0.05 mm the model adds at most 10 % to a
+printed). Goals: at the default 0.05 mm the model adds at most 10 % to a
 state-obs step; at 0.01 mm a model step costs at most 2 ms for one environment.
 """
 
@@ -44,8 +44,8 @@ import torch
 
 import mani_skill_cataract  # noqa: F401  (registers the task)
 from mani_skill_cataract.anatomy.params import EyeParams
-from mani_skill_cataract.arrays import BACKENDS
 from mani_skill_cataract.paths import cache_dir
+from mani_skill_cataract.tissue.arrays import BACKENDS
 from mani_skill_cataract.tissue.model import TissueModel
 from mani_skill_cataract.tissue.store import grid_for_eye
 
@@ -149,15 +149,15 @@ def main() -> None:
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
 
-    # reward_mode "none" for both: the env refuses a reward without the model, and the reward is not the model's cost.
+    # reward_mode "none" for both: the scene alone has no reward, and the reward is not the model's cost.
     def make(h):
         return gym.make(
-            ENV_ID,
+            "CataractScene-v1" if h is None else ENV_ID,
             obs_mode="state",
             render_backend="none",
             reward_mode="none",
             control_mode=args.control_mode,
-            voxel_size_m=h,
+            **({} if h is None else dict(voxel_size_m=h)),
         )
 
     print(

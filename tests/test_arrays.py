@@ -1,4 +1,4 @@
-"""The array shim's NumPy side: a view kept per live tensor, and its one-value and one-segment fast paths."""
+"""The tissue step's array shim, NumPy side: a view kept per live tensor, and its one-value and one-segment fast paths."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import pickle
 import numpy as np
 import torch
 
-from mani_skill_cataract import arrays
-from mani_skill_cataract.arrays import NumpyOps
+from mani_skill_cataract.tissue import arrays
+from mani_skill_cataract.tissue.arrays import NumpyOps
 
 
 def test_a_kept_view_follows_the_tensor_and_never_a_copy_of_it(tmp_path):
@@ -39,33 +39,16 @@ def test_a_kept_view_follows_the_tensor_and_never_a_copy_of_it(tmp_path):
     assert len(arrays._VIEWS) < 50
 
 
-def test_isin_of_one_value_equals_numpys():
-    a = np.array([3, 1, 3, 2, 0])
-    for values in (np.array([3]), np.array([5]), np.array([1, 3]), np.array([], dtype=np.int64)):
-        out = NumpyOps.isin(a, values)
-        assert out.dtype == bool and np.array_equal(out, np.isin(a, values))
-
-
-def test_one_segment_fast_paths_equal_the_general_ones():
-    # One env (the CPU's usual case) takes shortcuts in segment_sum and index_max/min; they must agree with the
-    # general NumPy path (two segments, one of them empty) and with torch.
-    rng = np.random.default_rng(0)
-    values = rng.normal(size=(50, 3))
+def test_the_one_env_fast_path_of_index_max_equals_the_general_one_and_torchs():
+    # One env (the CPU's usual case) takes a shortcut: every index is 0. It must agree with the general NumPy path
+    # (two segments, one of them empty) and with torch, NaN included.
     idx = np.zeros(50, dtype=np.int64)
-    for v in (values, values.astype(np.float32)):
-        one = NumpyOps.segment_sum(v, idx, 1)
-        assert one.dtype == np.float64 and one.shape == (1, 3)
-        assert np.allclose(one, NumpyOps.segment_sum(v, idx, 2)[:1], rtol=1e-12, atol=1e-12)
-    assert NumpyOps.segment_sum(values[:0], idx[:0], 1).tolist() == [[0.0, 0.0, 0.0]]
-    for name, start in (("index_max", -np.inf), ("index_min", np.inf)):
-        for v in (values[:, 0], values[:0, 0], np.array([np.nan, 1.0])):
-            out = np.full(1, start)
-            getattr(NumpyOps, name)(out, idx[: len(v)], v)
-            general = np.full(2, start)  # two segments: the general path
-            with np.errstate(invalid="ignore"):  # (ufunc.at warns of the NaN that it propagates)
-                getattr(NumpyOps, name)(general, idx[: len(v)], v)
-            ref = torch.full((1,), start, dtype=torch.float64)
-            getattr(arrays.TorchOps, name)(ref, torch.from_numpy(idx[: len(v)]), torch.from_numpy(v))
-            assert np.array_equal(out, general[:1], equal_nan=True) and np.array_equal(
-                out, ref.numpy(), equal_nan=True
-            ), (name, v)
+    for v in (np.random.default_rng(0).normal(size=50), np.zeros(0), np.array([np.nan, 1.0])):
+        out = np.full(1, -np.inf)
+        NumpyOps.index_max(out, idx[: len(v)], v)
+        general = np.full(2, -np.inf)  # two segments: the general path
+        with np.errstate(invalid="ignore"):  # (ufunc.at warns of the NaN that it propagates)
+            NumpyOps.index_max(general, idx[: len(v)], v)
+        ref = torch.full((1,), -np.inf, dtype=torch.float64)
+        arrays.TorchOps.index_max(ref, torch.from_numpy(idx[: len(v)]), torch.from_numpy(v))
+        assert np.array_equal(out, general[:1], equal_nan=True) and np.array_equal(out, ref.numpy(), equal_nan=True), v

@@ -35,7 +35,7 @@ from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 import mani_skill_cataract  # noqa: F401  (registers the env and the agents)
 from mani_skill_cataract.agents.keratome import CONTROL_MODES
 from mani_skill_cataract.envs.cataract_incision import DEFAULT_REWARD
-from mani_skill_cataract.technique import TechniqueRules
+from mani_skill_cataract.incision.technique import TechniqueRules
 
 ENV_ID = "CataractIncision-v1"
 STAGES = ("low_poly", "high_poly")

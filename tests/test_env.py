@@ -24,7 +24,7 @@ from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
 import mani_skill_cataract  # noqa: F401  (registers the env and the agents)
 from mani_skill_cataract.anatomy import CORNEA_LAYERS, EyeParams, Tissue
-from mani_skill_cataract.envs.cataract_incision import (
+from mani_skill_cataract.envs.cataract_scene import (
     STAGE_CONTROL_MODE,
     START_HEIGHT_ABOVE_APEX_M,
     START_RADIUS_M,
@@ -58,20 +58,6 @@ def _pose_tool(env, qpos=TOOL_QPOS_ABOVE_CORNEA, seed: int = 0) -> dict:
 
 
 # --------------------------------------------------------------------------------------------- observations
-def test_edge_points_and_their_distances_are_the_same_from_numpy_and_torch(make_env):
-    """On the CPU the env reads the sharp edge's distances to the eye on NumPy, on CUDA on torch."""
-    env = make_env(obs_mode="state", render_backend="none", control_mode="pd_ee_delta_pose").unwrapped
-    env.reset(seed=0)
-    env.step(torch.tensor([[0.3, -0.5, 0.2, 0.4, -0.2, 0.6]]))
-    raw = env.agent.tcp_raw_pose
-    points_t, points_np = (env.agent.sharp_edge_points_world(5, x) for x in (raw, raw.numpy()))
-    assert isinstance(points_np, np.ndarray) and points_np.dtype == np.float32
-    np.testing.assert_array_equal(points_np, points_t.numpy())
-    d_t, d_np = env.eye.surface_distance_m(points_t), env.eye.surface_distance_m(points_np)
-    assert isinstance(d_np, np.ndarray) and d_np.dtype == np.float32 and d_np.shape == (1, 9)
-    np.testing.assert_allclose(d_np, d_t.numpy(), rtol=0, atol=1e-8)  # float32 norms, rounded alike or one ulp off
-
-
 def test_state_obs_is_the_flattened_state_dict(make_env):
     flat = make_env(obs_mode="state")
     tree = make_env(obs_mode="state_dict")
@@ -462,3 +448,32 @@ def test_render_backend_none_for_state(make_env):
     ref, _ = make_env(obs_mode="state").reset(seed=0)
     first, _ = env.reset(seed=0)
     assert torch.equal(first, ref)
+
+
+# --------------------------------------------------------------------------------------------- the scene alone
+def test_the_scene_alone_observes_the_tool_and_never_ends_an_episode():
+    """CataractScene-v1: the task's scene without tissue: no reward, success or failure, the same start."""
+    scene = gym.make("CataractScene-v1", obs_mode="state_dict", render_backend="none", control_mode="pd_ee_delta_pose")
+    task = gym.make(ENV_ID, obs_mode="state_dict", render_backend="none", control_mode="pd_ee_delta_pose")
+    try:
+        obs, info = scene.reset(seed=3)
+        task_obs, _ = task.reset(seed=3)
+        assert set(obs["extra"]) == {"tcp_pose", "edge_to_eye_distance_m"}
+        assert "success" not in info and "fail" not in info
+        # One seed, one start: the scene and the task draw the tool's pose alike.
+        assert torch.equal(obs["agent"]["qpos"], task_obs["agent"]["qpos"])
+        assert torch.equal(obs["extra"]["edge_to_eye_distance_m"], task_obs["extra"]["edge_to_eye_distance_m"])
+        down = torch.tensor([[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]])
+        for _ in range(30):  # 6 mm down: into the eye, which the scene does not cut
+            obs, reward, terminated, truncated, info = scene.step(down)
+            assert float(reward) == 0.0 and not bool(terminated) and not bool(truncated)
+        assert float(obs["extra"]["edge_to_eye_distance_m"]) < 0  # the edge is inside the eye
+        assert not hasattr(scene.unwrapped, "tissue")
+    finally:
+        scene.close()
+        task.close()
+
+
+def test_the_scene_alone_has_no_reward_to_ask_for():
+    with pytest.raises(NotImplementedError, match="dense"):
+        gym.make("CataractScene-v1", reward_mode="dense", render_backend="none").reset(seed=0)

@@ -17,7 +17,7 @@ import torch
 
 import mani_skill_cataract  # noqa: F401
 from mani_skill_cataract.anatomy import Tissue
-from mani_skill_cataract.sectors import SECTOR_NAMES, SectorLayout
+from mani_skill_cataract.incision.sectors import SECTOR_NAMES, SectorLayout
 from mani_skill_cataract.surgeons import BAD_INCISIONS, ReferenceSurgeon, SurgeonParams, incision_checks, run_episode
 from mani_skill_cataract.surgeons.reference import CONTROL_MODE, ENV_ID, incision_azimuth
 

@@ -11,9 +11,8 @@ import torch
 
 import mani_skill_cataract  # noqa: F401
 from mani_skill_cataract.anatomy import Tissue
-from mani_skill_cataract.arrays import NumpyOps, TorchOps
 from mani_skill_cataract.envs.cataract_incision import DEFAULT_REWARD
-from mani_skill_cataract.sectors import (
+from mani_skill_cataract.incision.sectors import (
     NO_SECTOR,
     SECTOR_NAMES,
     SectorLayout,
@@ -21,7 +20,7 @@ from mani_skill_cataract.sectors import (
     check_sectors,
     half_of_sector,
 )
-from mani_skill_cataract.technique import TECHNIQUE_FLAGS, WIDTH_ALLOWANCE_VOXELS, TechniqueRules
+from mani_skill_cataract.incision.technique import TECHNIQUE_FLAGS, WIDTH_ALLOWANCE_VOXELS, TechniqueRules
 
 
 # ------------------------------------------------------------------------------------------------ sectors
@@ -242,36 +241,6 @@ def test_an_info_kept_does_not_change_as_the_env_steps_on():
     env.close()
 
 
-def test_the_task_gives_the_same_rewards_and_info_on_numpy_and_on_torch():
-    """On the CPU the per-step bookkeeping (info, reward, state summary, rules, the wound's measures) runs on NumPy
-    views of the state, on CUDA on torch: driven alike, both give the same."""
-    envs = [
-        make("high_poly", reward_technique_penalty=3.0, technique_rules=dict(max_chamber_depth_mm=0.3))
-        for _ in range(2)
-    ]
-    envs[1].unwrapped._use_task_ops(TorchOps)
-    runs = [straight_cut(env, tilt_up_deg=5.0, withdraw=False) for env in envs]
-    assert len(runs[0]) == len(runs[1]) > 10 and runs[0][-1][1]  # ends on a terminal flag
-    assert envs[0].unwrapped._ops is NumpyOps and envs[1].unwrapped._ops is TorchOps  # (resets keep them)
-    for (r_np, done_np, info_np), (r_torch, done_torch, info_torch) in zip(*runs):
-        assert r_np == pytest.approx(r_torch, rel=1e-6, abs=1e-6) and done_np == done_torch
-        assert info_np.keys() == info_torch.keys()
-        for key, value in info_np.items():
-            other = info_torch[key]
-            assert value.dtype == other.dtype and value.shape == other.shape, key
-            same = (
-                torch.allclose(value, other, rtol=1e-6, atol=1e-6)
-                if value.is_floating_point()
-                else torch.equal(value, other)
-            )
-            assert same, key
-    assert any(bool(info["technique_blade_angle"][0]) for _, _, info in runs[0])
-    obs = [env.unwrapped.get_obs() for env in envs]
-    assert torch.allclose(obs[0], obs[1], rtol=1e-6, atol=1e-7)
-    for env in envs:
-        env.close()
-
-
 def test_high_poly_rules_deny_success_and_punish_once():
     env = make("high_poly", reward_technique_penalty=3.0)
     steps = straight_cut(env, tilt_up_deg=5.0)  # too flat: a short tunnel, the blade angle out of band
@@ -380,6 +349,5 @@ def test_bad_task_arguments_are_refused():
         make(sector_layout="tilted")
     with pytest.raises(ValueError, match="accepted keys"):
         make(technique_rules=dict(tunnel=2))
-    with pytest.raises(ValueError, match="voxel_size_m"):
-        make(voxel_size_m=None, reward_mode="dense")
-    make(voxel_size_m=None, reward_mode="none").close()
+    with pytest.raises(ValueError, match="CataractScene-v1"):
+        make(voxel_size_m=None)

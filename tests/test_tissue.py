@@ -5,15 +5,14 @@ from __future__ import annotations
 import copy
 import math
 
-import numpy as np
 import pytest
 import torch
 from mani_skill.utils.geometry.rotation_conversions import quaternion_multiply
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import EyeParams, Tissue, build_geometry, tissue_at
-from mani_skill_cataract.arrays import BACKENDS, resolve_backend
 from mani_skill_cataract.rotations import rotation_vector_to_quaternion
+from mani_skill_cataract.tissue.arrays import BACKENDS, resolve_backend
 from mani_skill_cataract.tissue.grid import OPEN_ABOVE, OPEN_BELOW, STATE_BYTES_LIMIT, VoxelGrid, check_voxel_size
 from mani_skill_cataract.tissue.model import ELASTIC_LIMIT_M, TissueModel
 
@@ -323,9 +322,6 @@ def test_the_compiled_numpy_and_torch_steps_cut_and_tear_the_same_voxels():
             assert torch.allclose(m.stress_m3, reference.stress_m3, rtol=1e-12, atol=0), name
             assert torch.equal(m.indentation_m, reference.indentation_m), name
             assert all(torch.equal(x, y) for x, y in zip(m.step_removed(), reference.step_removed())), name
-            arrays = m.step_removed_arrays()  # what the env reads: the step's own kind of array, the same pairs
-            assert all(isinstance(x, np.ndarray if m.ops.name == "numpy" else torch.Tensor) for x in arrays), name
-            assert all(np.array_equal(np.asarray(x), y.numpy()) for x, y in zip(arrays, m.step_removed())), name
         if after is far:
             assert not reference.step_cut.any() and not reference.step_removed()[0].numel()
     assert (

@@ -136,15 +136,15 @@ def test_with_state_obs_the_wound_is_painted_when_something_renders(env):
     state.reset(seed=0)
     clean_view = state.render().clone()
     _cut(state)
-    assert u._unpainted  # queued by the steps
+    assert u.eye_scene.wound_queued  # queued by the steps
     sensors = u.get_sensor_images()
-    assert not u._unpainted
+    assert not u.eye_scene.wound_queued
     obs = _cut(env)  # the same cut with rgb obs
     for cam in ("top", "side", "corner"):
         assert torch.equal(sensors[cam]["rgb"][0], obs["sensor_data"][cam]["rgb"][0]), cam
     _cut(state)
-    assert u._unpainted
-    assert (state.render() != clean_view).any() and not u._unpainted
+    assert u.eye_scene.wound_queued
+    assert (state.render() != clean_view).any() and not u.eye_scene.wound_queued
     state.close()
 
 
@@ -153,7 +153,7 @@ def test_a_state_env_without_render_mode_builds_no_wound_tiles_and_says_so_when_
     need none); an image asked of such an env anyway warns that it shows no wound."""
     state = gym.make(ENV_ID, obs_mode="state", control_mode="pd_ee_delta_pose")
     u = state.unwrapped
-    assert u._wound_painter is None and not any(k.startswith("wound/") for k in u.segmentation_ids)
+    assert not u.eye_scene.draws_wound and not any(k.startswith("wound/") for k in u.segmentation_ids)
     _cut(state)
     assert int(u.tissue.cut_count.sum()) > 0  # the model cuts as in any env
     with pytest.warns(UserWarning, match="draws no wound"):
@@ -161,5 +161,5 @@ def test_a_state_env_without_render_mode_builds_no_wound_tiles_and_says_so_when_
     assert images["top"]["rgb"].shape == (1, 128, 128, 3)
     state.close()
     drawn = gym.make(ENV_ID, obs_mode="rgb", control_mode="pd_ee_delta_pose").unwrapped
-    assert drawn._wound_painter is not None and sum(k.startswith("wound/") for k in drawn.segmentation_ids) == 16
+    assert drawn.eye_scene.draws_wound and sum(k.startswith("wound/") for k in drawn.segmentation_ids) == 16
     drawn.close()

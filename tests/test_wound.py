@@ -18,9 +18,9 @@ import torch
 
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy import Tissue
+from mani_skill_cataract.incision.wound import _opening, count_openings, wound_geometry
 from mani_skill_cataract.tissue.grid import VoxelGrid
 from mani_skill_cataract.tissue.model import TissueModel
-from mani_skill_cataract.tissue.wound import _opening, count_openings, wound_geometry
 
 MM = 1e-3
 H = 0.05 * MM
@@ -212,15 +212,20 @@ def test_specks_beside_an_opening_are_not_perforations():
 
 
 @pytest.mark.parametrize("n", [0, 1, 500])
-def test_an_opening_measures_the_same_from_numpy_and_torch(n):
-    """On the CPU the env measures openings on NumPy arrays, on CUDA on torch: same centres and widths, NaN for
-    a row without voxels (row 1 always)."""
+def test_an_opening_measures_its_centre_and_long_axis_extent_per_env(n):
+    """Batched over envs, an opening's centre and width are each env's own: its voxels' mean, and their extent
+    along their principal axis plus a voxel; NaN for an env without voxels (env 1 always)."""
     rng = np.random.default_rng(n)
+    h = 0.05e-3
     centres = rng.normal(size=(n, 3)) * np.array([1.0, 0.3, 0.05]) * 1e-3
     env = rng.choice([0, 2], size=n)
-    mean_np, width_np = _opening(centres, env, 3, 0.05e-3)
-    mean_t, width_t = _opening(torch.from_numpy(centres), torch.from_numpy(env), 3, 0.05e-3)
-    assert isinstance(mean_np, np.ndarray) and mean_np.dtype == np.float64 and width_np.shape == (3,)
-    np.testing.assert_allclose(mean_np, mean_t.numpy(), rtol=1e-12, atol=0)
-    np.testing.assert_allclose(width_np, width_t.numpy(), rtol=1e-10, atol=0)
-    assert (np.isfinite(width_np) == (np.bincount(env, minlength=3) > 0)).all() and np.isnan(width_np[1])
+    mean, width = (x.numpy() for x in _opening(torch.from_numpy(centres), torch.from_numpy(env), 3, h))
+    for e in range(3):
+        mine = centres[env == e]
+        if not len(mine):
+            assert np.isnan(mean[e]).all() and np.isnan(width[e])
+            continue
+        d = mine - mine.mean(0)
+        axis = np.linalg.eigh(d.T @ d)[1][:, -1]
+        np.testing.assert_allclose(mean[e], mine.mean(0), rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(width[e], np.ptp(d @ axis) + h, rtol=1e-9)

@@ -12,7 +12,6 @@ from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.labels import tissue_at
 from mani_skill_cataract.anatomy.meshes import RENDER_MESH, build_meshes, write_meshes
 from mani_skill_cataract.anatomy.params import EyeParams
-from mani_skill_cataract.arrays import NumpyOps, ops_of
 from mani_skill_cataract.paths import EYE_ASSET_DIR, cache_dir, cache_key, cached_folder
 
 PROFILE_SAMPLES = 1025  # the posterior corneal profile's table: ~6 um apart, interpolation error well under 1 um
@@ -53,34 +52,31 @@ class Eye:
         u = torch.linspace(0.0, 1.0, PROFILE_SAMPLES, dtype=self.geometry.R_g.dtype, device=self.geometry.device)
         return self.geometry.cornea_posterior_z(self.geometry.r_l[:, None] * u)
 
-    def cornea_posterior_z_m(self, r_m):
-        """(B,) z of the posterior corneal surface at radii ``r_m`` (B,), clamped to [0, r_l]: a torch tensor, or a
-        NumPy array (from NumPy views of the eye's tensors) for a NumPy array.
+    def cornea_posterior_z_m(self, r_m: torch.Tensor) -> torch.Tensor:
+        """(B,) z of the posterior corneal surface at radii ``r_m`` (B,), clamped to [0, r_l].
 
         Interpolated in a per-eye table: the exact solve (:meth:`EyeGeometry.cornea_posterior_z`) bisects, too slow
         for every step.
         """
-        ops = ops_of(r_m)
-        table, v = self._posterior_table, ops.view
-        x = ops.clip(ops.astype(r_m, v(table).dtype) / v(self.geometry.r_l), 0.0, 1.0) * (PROFILE_SAMPLES - 1)
-        i = ops.clip(ops.astype(ops.floor(x), ops.int64), hi=PROFILE_SAMPLES - 2)
-        f = x - ops.astype(i, x.dtype)  # (NumPy would make float32 - int64 float64; torch keeps float32)
-        flat = v(table).reshape(-1)
-        row0 = v(self._row_starts)  # i's index into the flat table
-        return ops.take(flat, row0 + i) * (1 - f) + ops.take(flat, row0 + i + 1) * f
+        table = self._posterior_table
+        x = torch.clamp(r_m.to(table.dtype) / self.geometry.r_l, 0.0, 1.0) * (PROFILE_SAMPLES - 1)
+        i = torch.clamp(x.floor().to(torch.int64), max=PROFILE_SAMPLES - 2)
+        f = x - i.to(x.dtype)
+        flat = table.reshape(-1)
+        row0 = self._row_starts  # i's index into the flat table
+        return flat[row0 + i] * (1 - f) + flat[row0 + i + 1] * f
 
     @cached_property
     def _row_starts(self) -> torch.Tensor:
         """(B,) int64: where each eye's row of the posterior table starts in the flat table."""
         return torch.arange(self.geometry.batch_size, device=self.geometry.device) * PROFILE_SAMPLES
 
-    def cornea_anterior_z_m(self, r_m):
-        """z of the anterior corneal sphere at radii ``r_m`` (B, ...) (inside the limbus: the corneal surface); the
-        same kind of array as ``r_m``, as for :meth:`cornea_posterior_z_m`."""
-        g, ops = self.geometry, ops_of(r_m)
-        r = ops.astype(r_m, ops.view(g.R_a).dtype)  # in the eye's dtype
-        b = lambda x: g._b(ops.view(x), r)  # noqa: E731
-        return b(g.z_ca) + ops.sqrt(ops.clip(b(g.R_a) ** 2 - r**2, lo=0.0))
+    def cornea_anterior_z_m(self, r_m: torch.Tensor) -> torch.Tensor:
+        """z of the anterior corneal sphere at radii ``r_m`` (B, ...) (inside the limbus: the corneal surface)."""
+        g = self.geometry
+        r = r_m.to(g.R_a.dtype)
+        b = lambda x: g._b(x, r)  # noqa: E731
+        return b(g.z_ca) + torch.sqrt(torch.clamp(b(g.R_a) ** 2 - r**2, min=0.0))
 
     @cached_property
     def cornea_center_m(self) -> torch.Tensor:
@@ -103,11 +99,8 @@ class Eye:
         return tissue_at(self.geometry, points_m)
 
     def surface_distance_m(self, points_m: torch.Tensor) -> torch.Tensor:
-        """Signed distance (m) from world points (B, N, 3) to the eye's outer surface, positive outside: a torch
-        tensor, or a NumPy array (in the eye's dtype) for a NumPy array."""
+        """Signed distance (m) from world points (B, N, 3) to the eye's outer surface, positive outside."""
         g = self.geometry
-        if ops_of(points_m) is NumpyOps:
-            return g.surface_distance(points_m.astype(NumpyOps.view(g.R_g).dtype, copy=False))
         return g.surface_distance(points_m.to(g.device, g.R_g.dtype))
 
 

@@ -1,7 +1,7 @@
 """Analytic geometry of the eye, in metres, batched over environments.
 
 The eye frame is the world frame: the globe's centre at the origin, the optical axis +z, the corneal apex
-the highest point (see the brief, "Geometry and frames"). Everything is rotationally symmetric about the
+the highest point (the README's "Frames"). Everything is rotationally symmetric about the
 axis except the optic nerve and the vessels. The same functions feed the tissue labels (torch, CPU or CUDA)
 and the mesh generator (float64), so meshes and labels agree by construction.
 
@@ -36,7 +36,6 @@ import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.params import PERIPHERAL_PACHYMETRY_RADIUS_MM, EyeParams
-from mani_skill_cataract.arrays import ops_of
 
 MM = 1e-3
 
@@ -131,7 +130,7 @@ class EyeGeometry:
 
     # ---- profile functions; every scalar argument broadcasts as (B, 1) against (B, N) -------------------
     def _b(self, x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        return x.reshape(-1, *([1] * (like.ndim - 1)))  # (torch tensors or NumPy arrays)
+        return x.reshape(-1, *([1] * (like.ndim - 1)))
 
     def cornea_thickness(self, rho: torch.Tensor) -> torch.Tensor:
         """Thickness along the anterior normal at the anterior point of cylindrical radius ``rho``."""
@@ -212,19 +211,17 @@ class EyeGeometry:
         return b(self.z_lp) + b(self.R_lp) - torch.sqrt(torch.clamp(b(self.R_lp) ** 2 - r**2, min=0.0))
 
     def surface_distance(self, points: torch.Tensor) -> torch.Tensor:
-        """Signed distance (m) from points (B, N, 3) to the eye's outer surface: positive outside. A torch tensor,
-        or a NumPy array for a NumPy array (the env's per-step read on the CPU).
+        """Signed distance (m) from points (B, N, 3) to the eye's outer surface: positive outside.
 
         The outer surface is the union of the globe and the corneal sphere's cap; the minimum of the two
         spheres' signed distances is exact outside the eye (and a close bound inside).
         """
-        ops = ops_of(points)
-        b = lambda x: self._b(ops.view(x), points[..., 0])  # noqa: E731
-        d_globe = ops.norm(points) - b(self.R_g)
-        centre = ops.zeros(points.shape, points.dtype, points)
+        b = lambda x: self._b(x, points[..., 0])  # noqa: E731
+        d_globe = torch.linalg.vector_norm(points, dim=-1) - b(self.R_g)
+        centre = torch.zeros_like(points)
         centre[..., 2] = b(self.z_ca)
-        d_cornea = ops.norm(points - centre) - b(self.R_a)
-        return ops.minimum(d_globe, d_cornea)
+        d_cornea = torch.linalg.vector_norm(points - centre, dim=-1) - b(self.R_a)
+        return torch.minimum(d_globe, d_cornea)
 
 
 def _smoothstep(x: torch.Tensor) -> torch.Tensor:

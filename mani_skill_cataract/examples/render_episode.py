@@ -23,7 +23,7 @@ from PIL import Image
 
 import mani_skill_cataract  # noqa: F401  (registers the task)
 from mani_skill_cataract.anatomy.meshes import STAGES
-from mani_skill_cataract.sectors import SECTOR_NAMES, check_sector
+from mani_skill_cataract.incision.sectors import SECTOR_NAMES, check_sector
 from mani_skill_cataract.surgeons.reference import CONTROL_MODE, ReferenceSurgeon
 
 SENSORS = ("top", "side", "corner")

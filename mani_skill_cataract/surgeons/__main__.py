@@ -17,7 +17,7 @@ import torch
 import tyro
 
 import mani_skill_cataract  # noqa: F401  (registers the env)
-from mani_skill_cataract.sectors import SECTOR_NAMES, check_sector
+from mani_skill_cataract.incision.sectors import SECTOR_NAMES, check_sector
 from mani_skill_cataract.surgeons.reference import (
     BAD_INCISIONS,
     CONTROL_MODE,

@@ -6,7 +6,7 @@ ManiSkill's scripted motion-planning solutions do. One plan per episode, made at
 :meth:`ReferenceSurgeon.act` after a reset:
 
 - azimuth: the centre of the target sector (the env's drawn ``target_sector`` unless the params name one, in the
-  env's own :class:`~mani_skill_cataract.sectors.SectorLayout`), jittered (seeded) within the sector's middle half;
+  env's own :class:`~mani_skill_cataract.incision.sectors.SectorLayout`), jittered (seeded) within the sector's middle half;
 - incision frame: the tip points radially inward at that azimuth (toward the optical axis), tilted tip-UP by
   the blade angle from the iris plane, the blade's face otherwise level (no roll);
 - blade angle: the one whose straight path gives the requested tunnel length, found by bisection over the path's
@@ -57,9 +57,9 @@ from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle,
 from mani_skill_cataract.agents.keratome.blade import BladeGeometry
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS, Tissue, tissue_at
+from mani_skill_cataract.incision.sectors import SectorLayout, check_sector
+from mani_skill_cataract.incision.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.rotations import euler_zyx_to_matrix
-from mani_skill_cataract.sectors import SectorLayout, check_sector
-from mani_skill_cataract.technique import TECHNIQUE_FLAGS, TechniqueRules
 
 CONTROL_MODE = "pd_ee_delta_pose"
 ENV_ID = "CataractIncision-v1"
@@ -88,7 +88,7 @@ class SurgeonParams:
     """What the reference surgeon does (SI units).
 
     Attributes:
-        sector: the sector to cut in (index 0-5 or name, see :mod:`mani_skill_cataract.sectors`); None: the env's
+        sector: the sector to cut in (index 0-5 or name, see :mod:`mani_skill_cataract.incision.sectors`); None: the env's
             drawn target sector (``info["target_sector"]``), per env.
         layout: the sector layout ``sector`` refers to; None: the env's own ``sector_layout``.
         target_phi_rad: an explicit azimuth (rad, 0 = temporal, +x) instead of a sector's centre; no jitter.

@@ -21,7 +21,7 @@ import torch
 from mani_skill_cataract.anatomy.geometry import EyeGeometry, build_geometry
 from mani_skill_cataract.anatomy.labels import Tissue, tissue_at
 from mani_skill_cataract.anatomy.params import EyeParams
-from mani_skill_cataract.arrays import NumpyOps, ops_of
+from mani_skill_cataract.tissue.arrays import NumpyOps, ops_of
 
 # Tissue that is stored (and can be cut): everything solid.
 FLUIDS = (Tissue.AIR, Tissue.AQUEOUS, Tissue.VITREOUS)
@@ -83,7 +83,7 @@ class VoxelGrid:
     of the blade's blunt samples) skip the search. The index is derived from the runs, not stored.
 
     The queries (:meth:`keys`, :meth:`find`) take torch tensors or NumPy arrays (the
-    model's step on the CPU, see :mod:`~mani_skill_cataract.arrays`) and answer in the same kind.
+    model's step on the CPU, see :mod:`~mani_skill_cataract.tissue.arrays`) and answer in the same kind.
     """
 
     voxel_size_m: float

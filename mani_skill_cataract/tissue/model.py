@@ -28,7 +28,7 @@ when the blade moves away.
 
 Removed voxels no longer resist the blade. The state is batched torch on the env's device. On the CPU the step
 is compiled (:mod:`~mani_skill_cataract.tissue.kernel`), since array calls' per-call cost would dominate; on CUDA it
-runs batched in torch (:mod:`~mani_skill_cataract.arrays`).
+runs batched in torch (:mod:`~mani_skill_cataract.tissue.arrays`).
 """
 
 from __future__ import annotations
@@ -40,9 +40,9 @@ import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.labels import Tissue
-from mani_skill_cataract.arrays import NumpyOps, ops_for, ops_of, resolve_backend, state_rows
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 from mani_skill_cataract.tissue import kernel
+from mani_skill_cataract.tissue.arrays import NumpyOps, ops_for, resolve_backend, state_rows
 from mani_skill_cataract.tissue.grid import VoxelGrid, single_threaded_on_cpu
 
 NUM_LABELS = len(Tissue)
@@ -149,7 +149,7 @@ class TissueModel:
 
     The state is torch tensors on ``device`` (``removed``, the counts; this step's ``stress_m3`` and
     ``indentation_m``, the deepest indentation per tissue); :meth:`step` runs on
-    ``backend`` (:data:`~mani_skill_cataract.arrays.BACKENDS`): by default compiled on the CPU (``"numba"``),
+    ``backend`` (:data:`~mani_skill_cataract.tissue.arrays.BACKENDS`): by default compiled on the CPU (``"numba"``),
     batched torch elsewhere; ``"numpy"`` is the batched step on NumPy views on the CPU. All give the same cuts up to
     rounding (see :mod:`~mani_skill_cataract.tissue.kernel`).
     """
@@ -354,10 +354,9 @@ class TissueModel:
         tear removes the patch of the blade's plane that was overloaded)."""
         return self.torn_area_of(self.torn_count)
 
-    def torn_area_of(self, torn_count):
-        """(B,) float64 torn area (m^2) of (B, labels) torn counts, torch or NumPy (the env's views of them)."""
-        ops = ops_of(torn_count)
-        return ops.astype(torn_count.sum(1), ops.float64) * self.torn_voxel_area_m2
+    def torn_area_of(self, torn_count: torch.Tensor) -> torch.Tensor:
+        """(B,) float64 torn area (m^2) of (B, labels) torn counts."""
+        return torn_count.sum(1).to(torch.float64) * self.torn_voxel_area_m2
 
     def is_removed(self, env: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         words = self.removed[env, ids >> 5]
@@ -395,7 +394,7 @@ class TissueModel:
 
     @single_threaded_on_cpu
     def _step_batched(self, pose_before: torch.Tensor, pose_after: torch.Tensor) -> None:
-        """The step as batched array operations of ``self.ops`` (see :mod:`~mani_skill_cataract.arrays`)."""
+        """The step as batched array operations of ``self.ops`` (see :mod:`~mani_skill_cataract.tissue.arrays`)."""
         # Few ops: a step is bound by its count of array calls (and at fine voxels by the sweep's points). The
         # arithmetic on each point is that of the plain per-point formulas to the bit, so that batching and
         # skipping repeated voxels do not change which voxels are cut or torn.
@@ -507,15 +506,9 @@ class TissueModel:
 
     def step_removed(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(env, id) int64 of every voxel the last step removed, cut or torn."""
-        env, ids = self.step_removed_arrays()
-        return self.ops.tensor(env), self.ops.tensor(ids)
-
-    def step_removed_arrays(self):
-        """:meth:`step_removed` as arrays of ``self.ops`` (NumPy on the CPU's compiled and NumPy steps, torch
-        otherwise): what the task reads every step, without a round trip through torch."""
         bit = self.ops.cat(self._step_removed) if self._step_removed else self._a["no_bits"]
         env = bit // self._bits_per_env
-        return env, bit - env * self._bits_per_env
+        return self.ops.tensor(env), self.ops.tensor(bit - env * self._bits_per_env)
 
     @single_threaded_on_cpu
     def removed_pairs(self, envs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -48,7 +48,6 @@ from mani_skill_cataract.agents.keratome.controllers import (
     KeratomeEEPosControllerConfig,
     KeratomeEEPoseControllerConfig,
 )
-from mani_skill_cataract.arrays import ops_of
 from mani_skill_cataract.paths import KERATOME_ASSET_DIR
 from mani_skill_cataract.rotations import quat_matrix_constants, quat_to_matrices
 
@@ -170,19 +169,16 @@ class Keratome(BaseAgent):
     def sharp_edge_points_world(self, n_per_edge: int, tcp_raw_pose: torch.Tensor | None = None) -> torch.Tensor:
         """(num_envs, 2 * n_per_edge - 1, 3) world positions of points along the sharp edges (tip first).
 
-        ``tcp_raw_pose`` (num_envs, 7): the tip's pose if already read (a read costs more than this whole method);
-        given as a NumPy array, the points are one too.
+        ``tcp_raw_pose`` (num_envs, 7): the tip's pose if already read (a read costs more than this whole method).
         """
         pts = self._sharp_points_local.get(n_per_edge)
         if pts is None:  # once per sampling: no host-to-device copy every step
             pts = torch.as_tensor(self.blade.sharp_edge_points(n_per_edge), dtype=torch.float64, device=self.device)
             self._sharp_points_local[n_per_edge] = pts
         raw = self.tcp_raw_pose if tcp_raw_pose is None else tcp_raw_pose
-        ops = ops_of(raw)  # a NumPy array in: the env's per-step read on the CPU, at a fraction of torch's calls' cost
         # In float64: a float32 matmul would lose micrometres to TF32 on CUDA, where enabled.
-        coef, eye = (ops.view(c) for c in quat_matrix_constants(self.device))
-        rot_t = quat_to_matrices(ops.astype(raw[:, 3:], ops.float64), coef, eye)[:, 1]
-        return raw[:, None, :3] + ops.astype(ops.view(pts)[None] @ rot_t, raw.dtype)  # p + R x, row-wise
+        rot_t = quat_to_matrices(raw[:, 3:].to(torch.float64), *quat_matrix_constants(self.device))[:, 1]
+        return raw[:, None, :3] + (pts[None] @ rot_t).to(raw.dtype)  # p + R x, row-wise
 
 
 @register_agent()

@@ -35,7 +35,7 @@ flag                       raised when (default threshold) - clinical reason
 =========================  ==========================================================================================
 
 Measurements are exact to the voxel model's resolution: widths carry an allowance of ``WIDTH_ALLOWANCE_VOXELS``
-voxel sizes, the discretisation error of :func:`~mani_skill_cataract.tissue.wound.wound_geometry`'s widths.
+voxel sizes, the discretisation error of :func:`~mani_skill_cataract.incision.wound.wound_geometry`'s widths.
 """
 
 from __future__ import annotations
@@ -45,8 +45,6 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import torch
-
-from mani_skill_cataract.arrays import ops_of
 
 TECHNIQUE_FLAGS: tuple[str, ...] = (
     "entry_too_posterior",
@@ -146,8 +144,7 @@ class TechniqueRules:
         judged from then on, as it is still growing before; ``withdrawn``: the blade has left the opened wound.
         ``entry_inside_limbus_m``: the limbus radius minus the
         external opening centre's radius (NaN without one); ``torn_area_m2``: the blade area that has torn tissue
-        (:attr:`~mani_skill_cataract.tissue.TissueModel.torn_area_m2`). Torch tensors, or NumPy arrays (the env's views of its
-        state on the CPU), answered in the same kind.
+        (:attr:`~mani_skill_cataract.tissue.TissueModel.torn_area_m2`).
         """
         mm = 1e-3
         inside = entry_inside_limbus_m
@@ -166,7 +163,7 @@ class TechniqueRules:
             "multiple_perforations": withdrawn & (perforations > self.max_perforations),
             "blunt_tear": torn_area_m2 > self.blunt_tear_area_mm2 * mm**2,
         }
-        return ops_of(opened).stack([flags[f] for f in TECHNIQUE_FLAGS], -1)
+        return torch.stack([flags[f] for f in TECHNIQUE_FLAGS], -1)
 
     def max_wound_width_m(self, blade_width_m: float, voxel_size_m: float) -> float:
         """The widest an opening may measure (m): the blade, the rules' excess and the voxel measure's allowance."""
@@ -174,13 +171,13 @@ class TechniqueRules:
 
     def wound_within(
         self,
-        entry_inside_limbus_m,
-        tunnel_length_m,
-        external_width_m,
-        internal_width_m,
+        entry_inside_limbus_m: torch.Tensor,
+        tunnel_length_m: torch.Tensor,
+        external_width_m: torch.Tensor,
+        internal_width_m: torch.Tensor,
         blade_width_m: float,
         voxel_size_m: float,
-    ):
+    ) -> torch.Tensor:
         """(B,) bool: a finished wound's measures (m) meet the entry band, tunnel and width rules (NaN: not)."""
         mm, band, tunnel = 1e-3, self.entry_band_mm, self.tunnel_length_mm
         max_width = self.max_wound_width_m(blade_width_m, voxel_size_m)
@@ -193,6 +190,6 @@ class TechniqueRules:
             & (internal_width_m <= max_width)
         )
 
-    def gross_tear(self, torn_area_m2):
-        """(B,) bool: a tear so large that it ends the episode as a failure (torch or NumPy, as given)."""
+    def gross_tear(self, torn_area_m2: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: a tear so large that it ends the episode as a failure."""
         return torn_area_m2 > self.gross_tear_area_mm2 * 1e-6

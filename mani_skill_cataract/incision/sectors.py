@@ -1,6 +1,6 @@
 """Corneal sectors and halves: where on the clock face an incision lands (one definition, imported everywhere).
 
-Frames follow the brief: in the top camera's image +x is to the viewer's right and +y to 12 o'clock, and a point's
+Frames: in the top camera's image +x is to the viewer's right and +y to 12 o'clock, and a point's
 angle about the optical axis is ``phi = atan2(y, x)``. A wound's sector is taken from ``phi`` of its external
 opening's centre. The cornea is split into a right and a left half, and each half into three equal sectors,
 upper to lower:
@@ -30,8 +30,6 @@ from dataclasses import dataclass
 from typing import Iterable, Sequence
 
 import torch
-
-from mani_skill_cataract.arrays import ops_of
 
 SECTOR_NAMES: tuple[str, ...] = ("right_1", "right_2", "right_3", "left_1", "left_2", "left_3")
 HALF_NAMES: tuple[str, ...] = ("right", "left")
@@ -95,18 +93,17 @@ class SectorLayout:
 
         Computed in float64; an angle within rounding error (~1e-15 rad) of a boundary may fall on either side.
         """
-        ops = ops_of(phi)  # torch tensors or NumPy arrays (the env's wound measures on the CPU)
-        phi = ops.astype(phi, ops.float64)
-        nan = ops.isnan(phi)  # (set to 0 first: NumPy warns when it casts NaN to an integer)
+        phi = phi.to(torch.float64)
+        nan = torch.isnan(phi)
         # Angle counter-clockwise from the right half's lower boundary, in [0, 2 pi): sectors are [lower, upper).
-        ccw = ops.remainder(ops.where(nan, 0.0, phi) - self.right_lower_rad, 2 * math.pi)
+        ccw = torch.remainder(torch.where(nan, 0.0, phi) - self.right_lower_rad, 2 * math.pi)
         right = ccw < self.right_span_rad
         third_r = self.right_span_rad / 3
         third_l = (2 * math.pi - self.right_span_rad) / 3
-        in_right = 2 - ops.clip(ops.floor(ccw / third_r), 0, 2)  # right 3 is the lowest
-        in_left = 3 + ops.clip(ops.floor((ccw - self.right_span_rad) / third_l), 0, 2)
-        out = ops.astype(ops.where(right, in_right, in_left), ops.int64)
-        return ops.where(nan, NO_SECTOR, out)
+        in_right = 2 - torch.clamp(torch.floor(ccw / third_r), 0, 2)  # right 3 is the lowest
+        in_left = 3 + torch.clamp(torch.floor((ccw - self.right_span_rad) / third_l), 0, 2)
+        out = torch.where(right, in_right, in_left).to(torch.int64)
+        return torch.where(nan, NO_SECTOR, out)
 
     def half_of(self, phi: torch.Tensor) -> torch.Tensor:
         """Half index (0 right, 1 left) of angles ``phi``; ``NO_SECTOR`` where ``phi`` is NaN."""
@@ -115,12 +112,12 @@ class SectorLayout:
 
 def half_of_sector(sector: torch.Tensor) -> torch.Tensor:
     """Half index (0 right, 1 left) of sector indices; ``NO_SECTOR`` stays ``NO_SECTOR``."""
-    return ops_of(sector).where(sector < 0, sector, sector // 3)
+    return torch.where(sector < 0, sector, sector // 3)
 
 
 def angle_about_axis(points: torch.Tensor) -> torch.Tensor:
     """``phi = atan2(y, x)`` (rad, in (-pi, pi]) of points (..., 3) about the optical axis; NaN stays NaN."""
-    return ops_of(points).arctan2(points[..., 1], points[..., 0])
+    return torch.atan2(points[..., 1], points[..., 0])
 
 
 def check_sector(sector: int | str) -> int:

@@ -50,7 +50,6 @@ import numpy as np
 import torch
 
 from mani_skill_cataract.anatomy.labels import CORNEA_LAYERS
-from mani_skill_cataract.arrays import NumpyOps, ops_of
 from mani_skill_cataract.tissue.grid import OPEN_ABOVE, OPEN_BELOW
 from mani_skill_cataract.tissue.model import TissueModel
 
@@ -60,22 +59,26 @@ MIN_PERFORATION_AREA_M2 = (0.1e-3) ** 2  # a hole smaller than 0.1 x 0.1 mm is a
 _NAN = float("nan")
 
 
-def _opening(centres, env, num_envs: int, h: float):
+def _opening(centres: torch.Tensor, env: torch.Tensor, num_envs: int, h: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-env centroid (B, 3) and long-axis extent + h (B,) of voxel centres (N, 3) float64; NaN where empty."""
-    ops = ops_of(centres)
-    count = ops.astype(ops.bincount(env, minlength=num_envs), ops.float64)
+    count = torch.bincount(env, minlength=num_envs).to(torch.float64)
     some = count > 0
-    mean = ops.segment_sum(centres, env, num_envs) / ops.clip(count, lo=1.0)[:, None]
+    per_env = count.clamp(min=1.0)
+    mean = torch.zeros(num_envs, 3, dtype=centres.dtype, device=centres.device).index_add_(0, env, centres)
+    mean = mean / per_env[:, None]
     d = centres - mean[env]
-    cov = ops.segment_gram(d, env, num_envs) / ops.clip(count, lo=1.0)[:, None, None]
-    cov = ops.where(some[:, None, None], cov, ops.eye(3, ops.float64, centres))
-    _, vecs = ops.eigh(cov)  # ascending eigenvalues: [..., 0] ~ the opening's normal, [..., -1] its long axis
+    cov = torch.zeros(num_envs, 3, 3, dtype=d.dtype, device=d.device).index_add_(0, env, d[:, :, None] * d[:, None, :])
+    cov = torch.where(some[:, None, None], cov / per_env[:, None, None], torch.eye(3, dtype=d.dtype, device=d.device))
+    _, vecs = torch.linalg.eigh(cov)  # ascending eigenvalues: [..., 0] ~ the opening's normal, [..., -1] its long axis
     along = (d * vecs[env, :, -1]).sum(-1)
-    hi, lo = ops.full(num_envs, -math.inf, count), ops.full(num_envs, math.inf, count)
-    ops.index_max(hi, env, along)
-    ops.index_min(lo, env, along)
-    width = ops.where(some, hi - lo + h, _NAN)
-    return ops.where(some[:, None], mean, _NAN), width
+    hi = torch.full((num_envs,), -math.inf, dtype=count.dtype, device=count.device).scatter_reduce_(
+        0, env, along, "amax"
+    )
+    lo = torch.full((num_envs,), math.inf, dtype=count.dtype, device=count.device).scatter_reduce_(
+        0, env, along, "amin"
+    )
+    width = torch.where(some, hi - lo + h, _NAN)
+    return torch.where(some[:, None], mean, _NAN), width
 
 
 def count_openings(columns: np.ndarray, voxel_size_m: float) -> int:
@@ -115,19 +118,17 @@ def surface_voxels(
 ) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Of removed voxels ``(env, ids)``: the corneal ones at the external and at the internal surface.
 
-    Returns ``{"external": (env, ijk), "internal": (env, ijk)}`` (int64; ijk (N, 3) voxel indices), torch tensors or
-    NumPy arrays as the input. Whether a voxel lies at a surface is fixed by the grid (no tissue stored above, or
+    Returns ``{"external": (env, ijk), "internal": (env, ijk)}`` (int64; ijk (N, 3) voxel indices). Whether a voxel lies at a surface is fixed by the grid (no tissue stored above, or
     below, it), so an env can collect its openings' voxels step by step from the voxels each step removes.
     """
-    grid, ops = model.grid, ops_of(ids)
+    grid = model.grid
     # The openings are the removed corneal voxels at the top (external) and the bottom (internal) of their
     # column's tissue: the corneal surfaces at any voxel size, even where a thin layer is not resolved. Such a
     # voxel is its run's top (bottom) voxel, in a run with no stored voxel above (below) it (VoxelGrid.run_open).
-    a = grid.arrays(ops)
     run, offset, key = grid.locate(ids)
-    cornea = ops.view(_is_cornea(model.device))[ops.astype(a["run_label"][run], ops.int64)]  # (torch: uint8 would mask)
-    is_open = a["run_open"][run]
-    top = (offset == ops.astype(a["run_length"][run], ops.int64) - 1) & ((is_open & OPEN_ABOVE) > 0)
+    cornea = _is_cornea(model.device)[grid.run_label[run].to(torch.int64)]  # (a uint8 index would mask)
+    is_open = grid.run_open[run]
+    top = (offset == grid.run_length[run].to(torch.int64) - 1) & ((is_open & OPEN_ABOVE) > 0)
     bottom = (offset == 0) & ((is_open & OPEN_BELOW) > 0)
     return {
         name: (env[sel], grid.key_indices(key[sel]))
@@ -136,34 +137,30 @@ def surface_voxels(
 
 
 def measure_opening(grid, name: str, env: torch.Tensor, ijk: torch.Tensor, num_rows: int) -> dict[str, torch.Tensor]:
-    """One opening's measures of ``num_rows`` environments from its surface voxels (``env``: rows 0..num_rows-1),
-    torch tensors or NumPy arrays as the input.
+    """One opening's measures of ``num_rows`` environments from its surface voxels (``env``: rows 0..num_rows-1).
 
     ``name`` is ``"external"`` or ``"internal"``; the centre is float64 here (the tunnel is measured from it),
     float32 in :func:`measure_openings`; the internal opening's perforations come with it.
     """
-    ops, h = ops_of(ijk), grid.voxel_size_m
+    h = grid.voxel_size_m
     centre, width = _opening(grid.index_centers(ijk), env, num_rows, h)
-    out = {f"{name}_center_m": centre, f"{name}_width_m": ops.astype(width, ops.float32)}
+    out = {f"{name}_center_m": centre, f"{name}_width_m": width.to(torch.float32)}
     if name == "internal":
         perforations = np.zeros(num_rows, dtype=np.int64)
         if len(env):
-            order = ops.argsort_stable(env)
-            env_np, ijk_np = ops.to_numpy(env[order]), ops.to_numpy(ijk[order])
+            order = torch.argsort(env, stable=True)
+            env_np, ijk_np = env[order].cpu().numpy(), ijk[order].cpu().numpy()
             bounds = np.searchsorted(env_np, np.arange(num_rows + 1))
             for b in np.nonzero(np.diff(bounds))[0]:
                 # The posterior surface is a height field over the columns: count components of its columns.
                 perforations[b] = count_openings(ijk_np[bounds[b] : bounds[b + 1], :2], h)
-        out["internal_perforations"] = (
-            perforations if ops is NumpyOps else torch.from_numpy(perforations).to(env.device)
-        )
+        out["internal_perforations"] = torch.from_numpy(perforations).to(env.device)
     return out
 
 
 def tunnel_length(external_center_m: torch.Tensor, internal_center_m: torch.Tensor) -> torch.Tensor:
-    """(B,) float32 distance between the openings' centres (B, 3) float64: the tunnel's length (either kind)."""
-    ops = ops_of(external_center_m)
-    return ops.astype(ops.norm(external_center_m - internal_center_m), ops.float32)
+    """(B,) float32 distance between the openings' centres (B, 3) float64: the tunnel's length."""
+    return torch.linalg.vector_norm(external_center_m - internal_center_m, dim=-1).to(torch.float32)
 
 
 def measure_openings(
@@ -171,16 +168,14 @@ def measure_openings(
 ) -> dict[str, torch.Tensor]:
     """The wound's measures (module docstring) of ``num_rows`` environments from their surface voxels.
 
-    ``surface`` is :func:`surface_voxels`' output with ``env`` holding row indices 0..num_rows-1 (any order),
-    torch tensors or NumPy arrays (answered in the same kind).
+    ``surface`` is :func:`surface_voxels`' output with ``env`` holding row indices 0..num_rows-1 (any order).
     """
     out = {}
     for name in OPENINGS:
         out.update(measure_opening(grid, name, *surface[name], num_rows))
     out["tunnel_length_m"] = tunnel_length(out["external_center_m"], out["internal_center_m"])
-    ops = ops_of(out["tunnel_length_m"])
     for name in OPENINGS:
-        out[f"{name}_center_m"] = ops.astype(out[f"{name}_center_m"], ops.float32)
+        out[f"{name}_center_m"] = out[f"{name}_center_m"].to(torch.float32)
     return out
 
 

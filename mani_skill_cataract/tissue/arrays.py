@@ -1,12 +1,15 @@
-"""Array operations spelled once for two backends, torch and NumPy: the tissue model's batched step and the
-task's per-step bookkeeping (info, reward, technique rules, the wound's measures) use them.
+"""The tissue step's one array-backend boundary: its batched step spelled once for torch and NumPy.
 
-A step of one environment is about a hundred small array operations. On the CPU each costs about 7 us as a torch call
-and about 1.5 us in NumPy; the CPU's default is the compiled step (:mod:`~mani_skill_cataract.tissue.kernel`), and
-the batched step runs there on NumPy views of the model's torch tensors (``Tensor.numpy()`` shares the memory: the
-state stays in torch tensors, which the env, the state dict and the wound code read). On CUDA the same code runs on
-torch, batched over thousands of environments. Only the operations whose names or signatures differ between the two
-are here; operators (``+``, ``@``, ``&``, ``<<``, indexing) are shared.
+Everything else in the package is torch. The tissue's step is the exception because it is the one place where a
+second backend pays (``benchmarks/tissue_step.py``): a step of one environment is about a hundred small array
+operations, about 7 us each as torch calls on the CPU and 1.5 us in NumPy. On the CPU the default step is compiled
+(:mod:`~mani_skill_cataract.tissue.kernel`, on NumPy views of the model's torch tensors: ``Tensor.numpy()`` shares
+the memory, so the state stays in torch tensors, which everything else reads); the batched step runs on NumPy views
+there too (``backend="numpy"``, a check of the compiled one) and on torch on CUDA, batched over thousands of
+environments. Only the operations whose names or signatures differ between the two are here; operators (``+``,
+``@``, ``&``, ``<<``, indexing) are shared. ``array-api-compat`` would give both one namespace, but it has no
+scatter operations (``index_add``, ``scatter_reduce``) and adds 3-4 us to every call
+(``benchmarks/array_backends.py``).
 """
 
 from __future__ import annotations
@@ -26,29 +29,18 @@ class TorchOps:
 
     name = "torch"
     float32, float64, int64 = torch.float32, torch.float64, torch.int64
-    cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, minimum, unique, amin, amax = (
+    cat, stack, where, floor, sin, arccos, maximum, minimum, unique, amin, amax = (
         torch.cat,
         torch.stack,
         torch.where,
         torch.floor,
-        torch.sqrt,
         torch.sin,
         torch.acos,
-        torch.atan2,
-        torch.rad2deg,
-        torch.remainder,
         torch.maximum,
         torch.minimum,
         torch.unique,
         torch.amin,
         torch.amax,
-    )
-    bincount, isin, isnan, nan_to_num, eigh = (
-        torch.bincount,
-        torch.isin,
-        torch.isnan,
-        torch.nan_to_num,
-        torch.linalg.eigh,
     )
 
     @staticmethod
@@ -62,50 +54,13 @@ class TorchOps:
         return a
 
     @staticmethod
-    def copy(a: torch.Tensor) -> torch.Tensor:
-        """A C-contiguous copy (``contiguous()`` would return a transposed row vector itself, not a copy)."""
-        return a.clone(memory_format=torch.contiguous_format)
-
-    @staticmethod
-    def to_numpy(a: torch.Tensor) -> np.ndarray:
-        return a.cpu().numpy()
-
-    @staticmethod
-    def zeros(shape, dtype, like: torch.Tensor) -> torch.Tensor:
-        """Zeros of ``shape`` and ``dtype`` on the device of ``like``."""
-        return torch.zeros(shape, dtype=dtype, device=like.device)
-
-    @staticmethod
-    def eye(n: int, dtype, like: torch.Tensor) -> torch.Tensor:
-        return torch.eye(n, dtype=dtype, device=like.device)
-
-    @staticmethod
     def searchsorted(a: torch.Tensor, v: torch.Tensor, right: bool = False) -> torch.Tensor:
         return torch.searchsorted(a, v, right=right)
-
-    @staticmethod
-    def argsort_stable(a: torch.Tensor) -> torch.Tensor:
-        return torch.argsort(a, stable=True)
-
-    @staticmethod
-    def segment_sum(values: torch.Tensor, idx: torch.Tensor, n: int) -> torch.Tensor:
-        """(n, ...) sums of the rows of ``values`` (N, ...) by their segment ``idx`` (N,) in [0, n)."""
-        out = torch.zeros((n,) + tuple(values.shape[1:]), dtype=values.dtype, device=values.device)
-        return out.index_add_(0, idx, values)
-
-    @staticmethod
-    def segment_gram(d: torch.Tensor, idx: torch.Tensor, n: int) -> torch.Tensor:
-        """(n, K, K) sums of the outer products of the rows of ``d`` (N, K) by their segment ``idx`` (N,)."""
-        return TorchOps.segment_sum(d[:, :, None] * d[:, None, :], idx, n)
 
     @staticmethod
     def index_max(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor) -> None:
         """``out[idx] = max(out[idx], values)`` in place, over repeated indices too."""
         out.scatter_reduce_(0, idx, values, "amax")
-
-    @staticmethod
-    def index_min(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor) -> None:
-        out.scatter_reduce_(0, idx, values, "amin")
 
     @staticmethod
     def astype(a: torch.Tensor, dtype) -> torch.Tensor:
@@ -151,7 +106,7 @@ def _forget_view(key: int, _ref, views: dict = _VIEWS) -> None:
 
 
 def _index_reduce(ufunc):
-    """``out[idx] = ufunc(out[idx], values)`` in place over repeated indices, for ``np.maximum`` or ``np.minimum``."""
+    """``out[idx] = ufunc(out[idx], values)`` in place over repeated indices (``np.maximum``: the deepest indentation)."""
 
     def reduce_at(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
         if len(out) == 1 and len(values):  # one env: every index is 0 (ufunc.at costs several reductions)
@@ -167,75 +122,23 @@ class NumpyOps:
 
     name = "numpy"
     float32, float64, int64 = np.float32, np.float64, np.int64
-    cat, stack, where, floor, sqrt, sin, arccos, arctan2, rad2deg, remainder, maximum, minimum, amin, amax = (
+    cat, stack, where, floor, sin, arccos, maximum, minimum, amin, amax = (
         np.concatenate,
         np.stack,
         np.where,
         np.floor,
-        np.sqrt,
         np.sin,
         np.arccos,
-        np.arctan2,
-        np.rad2deg,
-        np.remainder,
         np.maximum,
         np.minimum,
         np.amin,
         np.amax,
     )
-    bincount, isnan, nan_to_num, eigh = np.bincount, np.isnan, np.nan_to_num, np.linalg.eigh
-
-    @staticmethod
-    def isin(a: np.ndarray, values: np.ndarray) -> np.ndarray:
-        # One value (one CPU env): a comparison, a twentieth of np.isin's cost
-        return a == values[0] if len(values) == 1 else np.isin(a, values)
-
-    index_max, index_min = staticmethod(_index_reduce(np.maximum)), staticmethod(_index_reduce(np.minimum))
-
-    @staticmethod
-    def segment_sum(values: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
-        """(n, ...) sums (float64) of the rows of ``values`` (N, ...) by their segment ``idx`` (N,) in [0, n): a
-        weighted bincount per column (np.add.at on rows of thousands of voxels costs several times more)."""
-        if n == 1:  # one env (the CPU's usual case): every row is segment 0
-            return values.sum(0, dtype=np.float64, keepdims=True)
-        columns = values.reshape(len(values), int(np.prod(values.shape[1:])))  # (-1 cannot size an empty one)
-        sums = [np.bincount(idx, weights=columns[:, j], minlength=n) for j in range(columns.shape[1])]
-        return np.stack(sums, 1).reshape((n,) + values.shape[1:])
-
-    @staticmethod
-    def segment_gram(d: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
-        """(n, K, K) sums of the outer products of the rows of ``d`` (N, K) by their segment ``idx`` (N,): one
-        product d_s^T d_s per segment (on the CPU the env measures one at a time), not N outer products."""
-        out = np.zeros((n, d.shape[1], d.shape[1]))
-        for s in range(n):
-            rows = d if n == 1 else d[idx == s]
-            out[s] = rows.T @ rows
-        return out
-
-    @staticmethod
-    def to_numpy(a: np.ndarray) -> np.ndarray:
-        return a
-
-    @staticmethod
-    def zeros(shape, dtype, like: np.ndarray) -> np.ndarray:
-        return np.zeros(shape, dtype)
-
-    @staticmethod
-    def eye(n: int, dtype, like: np.ndarray) -> np.ndarray:
-        return np.eye(n, dtype=dtype)
+    index_max = staticmethod(_index_reduce(np.maximum))
 
     @staticmethod
     def searchsorted(a: np.ndarray, v: np.ndarray, right: bool = False) -> np.ndarray:
         return np.searchsorted(a, v, side="right" if right else "left")
-
-    @staticmethod
-    def argsort_stable(a: np.ndarray) -> np.ndarray:
-        return np.argsort(a, kind="stable")
-
-    @staticmethod
-    def copy(a: np.ndarray) -> np.ndarray:
-        """A C-contiguous copy (``np.ascontiguousarray`` would return a transposed row vector itself)."""
-        return a.copy(order="C")
 
     @staticmethod
     def unique(a: np.ndarray) -> np.ndarray:
@@ -300,12 +203,6 @@ def resolve_backend(device: torch.device, backend: str | None = None) -> str:
 def ops_of(a):
     """The operations of an array's kind: NumPy for NumPy arrays (and scalars), torch for tensors."""
     return NumpyOps if isinstance(a, (np.ndarray, np.generic)) else TorchOps
-
-
-def ops_for_device(device: torch.device):
-    """The array operations for tensors on ``device``: NumPy views on the CPU (a fifth of torch's per-call cost),
-    torch elsewhere."""
-    return NumpyOps if device.type == "cpu" else TorchOps
 
 
 def ops_for(backend: str):
