@@ -1,15 +1,16 @@
 """The tissue step's one array-backend boundary: its batched step spelled once for torch and NumPy.
 
 Everything else in the package is torch. The tissue's step is the exception because it is the one place where a
-second backend pays (``benchmarks/tissue_step.py``): a step of one environment is about a hundred small array
-operations, about 7 us each as torch calls on the CPU and 1.5 us in NumPy. On the CPU the default step is compiled
-(:mod:`~mani_skill_cataract.tissue.kernel`, on NumPy views of the model's torch tensors: ``Tensor.numpy()`` shares
-the memory, so the state stays in torch tensors, which everything else reads); the batched step runs on NumPy views
-there too (``backend="numpy"``, a check of the compiled one) and on torch on CUDA, batched over thousands of
-environments. Only the operations whose names or signatures differ between the two are here; operators (``+``,
-``@``, ``&``, ``<<``, indexing) are shared. ``array-api-compat`` would give both one namespace, but it has no
-scatter operations (``index_add``, ``scatter_reduce``) and adds 3-4 us to every call
-(``benchmarks/array_backends.py``).
+second backend pays (``benchmarks/array_backends.py``): a step of one environment is about a hundred small array
+operations, and on the CPU a torch call costs about twice a NumPy one (5.0 against 2.4 us over the benchmark's
+mix). On the CPU the default step is compiled (:mod:`~mani_skill_cataract.tissue.kernel`, on NumPy views
+of the model's torch tensors: ``Tensor.numpy()`` shares the memory, so the state stays in torch tensors, which
+everything else reads): 0.06-0.07 ms a step on reference-surgeon episodes, against 1.3-1.5 ms for the batched step
+in torch. The batched step runs on torch on CUDA, batched over thousands of environments, and on NumPy views on the
+CPU on request (``backend="numpy"``, a check of the compiled one). Only the operations whose names or signatures
+differ between the two are here; operators (``+``, ``@``, ``&``, ``<<``, indexing) are shared. ``array-api-compat``
+would give both one namespace, at about 9 % more per call, but it has no scatter operations (``index_add``,
+``scatter_reduce``), which the step's counts, stress and indentation need.
 """
 
 from __future__ import annotations
