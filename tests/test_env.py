@@ -477,3 +477,46 @@ def test_the_scene_alone_observes_the_tool_and_never_ends_an_episode():
 def test_the_scene_alone_has_no_reward_to_ask_for():
     with pytest.raises(NotImplementedError, match="dense"):
         gym.make("CataractScene-v1", reward_mode="dense", render_backend="none").reset(seed=0)
+
+
+# --------------------------------------------------------------------------------------------- the curriculum's ids
+def test_the_two_stage_ids_share_their_spaces_and_the_low_poly_one_holds_the_rotation():
+    envs = {
+        eid: gym.make(eid, obs_mode="state", render_backend="none")
+        for eid in ("CataractIncisionLowPoly-v1", "CataractIncisionHighPoly-v1")
+    }
+    try:
+        low, high = envs.values()
+        assert low.observation_space == high.observation_space and low.action_space == high.action_space
+        assert low.action_space.shape == (6,) and low.unwrapped.stage == "low_poly" != high.unwrapped.stage
+        turn_and_move = torch.tensor([[1.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
+        moved = {}
+        for eid, env in envs.items():
+            env.reset(seed=0)
+            before = env.unwrapped.agent.tcp_pose
+            env.step(turn_and_move)
+            after = env.unwrapped.agent.tcp_pose
+            turned = float((quaternion_to_matrix(after.q) - quaternion_to_matrix(before.q)).abs().max())
+            moved[eid] = (float(after.p[0, 0] - before.p[0, 0]), turned)
+        assert moved["CataractIncisionLowPoly-v1"][1] == 0.0  # held
+        assert moved["CataractIncisionHighPoly-v1"][1] > 0.01  # turned (2 deg about z)
+        for dx, _ in moved.values():
+            assert abs(dx - STEP_M) < 1e-5  # both move the tip 0.2 mm along +x
+    finally:
+        for env in envs.values():
+            env.close()
+
+
+def test_hold_rotation_is_refused_outside_pd_ee_delta_pose():
+    with pytest.raises(ValueError, match="hold_rotation=True needs control_mode='pd_ee_delta_pose'"):
+        gym.make(ENV_ID, hold_rotation=True, control_mode="pd_joint_delta_pos", render_backend="none")
+
+
+def test_a_reset_can_set_the_episodes_target_sector(make_env):
+    env = make_env(obs_mode="state", render_backend="none", target_sector="right_1")
+    _, info = env.reset(seed=0, options=dict(target_sector="left_2"))
+    assert int(info["target_sector"]) == 4
+    _, info = env.reset(seed=0)
+    assert int(info["target_sector"]) == 0  # the next episode draws from target_sector again
+    with pytest.raises(ValueError, match="left_9"):
+        env.reset(seed=0, options=dict(target_sector="left_9"))

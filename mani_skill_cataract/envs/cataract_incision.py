@@ -9,7 +9,7 @@ from mani_skill.utils.registration import register_env
 
 from mani_skill_cataract.envs.cataract_scene import CataractSceneEnv
 from mani_skill_cataract.incision import SECTOR_NAMES, TECHNIQUE_FLAGS, IncisionTracker, SectorLayout, TechniqueRules
-from mani_skill_cataract.incision.sectors import check_sectors
+from mani_skill_cataract.incision.sectors import check_sector, check_sectors
 from mani_skill_cataract.incision.wound import wound_geometry
 from mani_skill_cataract.reward import RewardParams
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
@@ -33,7 +33,7 @@ class CataractIncisionEnv(CataractSceneEnv):
     which deform it elastically and tear it only past its elastic limit.
 
     **Randomizations:** the scene's (the tool's start pose; the anatomy with ``randomize_anatomy``), and the target
-    sector, drawn per episode from ``target_sector``.
+    sector, drawn per episode from ``target_sector`` (or given: ``reset(options=dict(target_sector=...))``).
 
     **Success Conditions:** the incision is *opened* (its internal opening at least
     :data:`~mani_skill_cataract.incision.tracker.OPENED_WIDTH_FRACTION` = 80 % of the blade's width: only a path
@@ -147,6 +147,8 @@ class CataractIncisionEnv(CataractSceneEnv):
         self._place_tool(env_idx, draws)
         self.tissue.reset(env_idx)
         self.incision.reset(env_idx, draws[:, 6])
+        if options.get("target_sector") is not None:  # reset(options=dict(target_sector=...)): this episode's
+            self.incision.target[env_idx] = check_sector(options["target_sector"])
         self.eye_scene.initialize(env_idx)
 
     def _get_obs_extra(self, info: dict):
@@ -235,3 +237,24 @@ class CataractIncisionEnv(CataractSceneEnv):
         self.incision.load_state_dict(task, env_idx)
         envs = torch.arange(self.num_envs) if env_idx is None else torch.as_tensor(env_idx).cpu()
         self.eye_scene.initialize(envs)
+
+
+# One id per stage of the curriculum, with the same observation and action spaces (6-number pd_ee_delta_pose; the
+# low-poly stage holds the rotation part): ManiSkill's own baselines, which take only an env id, train each stage.
+register_env(
+    "CataractIncisionLowPoly-v1",
+    max_episode_steps=200,
+    stage="low_poly",
+    control_mode="pd_ee_delta_pose",
+    hold_rotation=True,
+    technique_rules=TechniqueRules().to_dict(),
+    **DEFAULT_REWARD,
+)(CataractIncisionEnv)
+register_env(
+    "CataractIncisionHighPoly-v1",
+    max_episode_steps=200,
+    stage="high_poly",
+    control_mode="pd_ee_delta_pose",
+    technique_rules=TechniqueRules().to_dict(),
+    **DEFAULT_REWARD,
+)(CataractIncisionEnv)

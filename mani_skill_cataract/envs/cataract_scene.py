@@ -72,6 +72,9 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
     - ``randomize_anatomy``: sample the eye per sub-scene at each reconfiguration (seeded by the reset seed); with
       one env ``reconfiguration_freq`` defaults to 1, a new eye every episode. Meshes of eyes other than the default
       are generated once and cached.
+    - ``hold_rotation``: with ``pd_ee_delta_pose``, ignore the action's rotation (its last three numbers): the tool
+      keeps its orientation, as in ``pd_ee_delta_pos``, with the 6-number action of the full mode. The curriculum's
+      low-poly stage (``CataractIncisionLowPoly-v1``) holds it, so one policy, with its spaces, carries over.
 
     Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternion of the blade tip) and
     ``edge_to_eye_distance_m`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
@@ -99,6 +102,7 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
         robot_uids: str | None = None,
         render_backend: str = "gpu",
         reconfiguration_freq: int | None = None,
+        hold_rotation: bool = False,
         **kwargs,
     ):
         if stage not in STAGES:
@@ -107,6 +111,12 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
         control_mode = control_mode or STAGE_CONTROL_MODE[stage]
         if control_mode not in CONTROL_MODES:
             raise ValueError(f"control_mode={control_mode!r} is not accepted; use one of {list(CONTROL_MODES)}")
+        if hold_rotation and control_mode != "pd_ee_delta_pose":
+            raise ValueError(
+                f"hold_rotation=True needs control_mode='pd_ee_delta_pose' (its rotation part is held), not "
+                f"{control_mode!r}; pd_ee_delta_pos holds the rotation with a 3-number action"
+            )
+        self.hold_rotation = bool(hold_rotation)
         self.eye_overrides = dict(eye_params or {})
         self.default_eye_params = EyeParams.from_overrides(self.eye_overrides)
         self.randomize_anatomy = bool(randomize_anatomy)
@@ -290,6 +300,9 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
         return self._holding_tool_reading(super().reset, seed=seed, options=options)
 
     def step(self, action):
+        if self.hold_rotation and action is not None:
+            action = torch.as_tensor(action).clone()
+            action[..., 3:] = 0  # (the shape is checked on: a wrong one still gets its error)
         return self._holding_tool_reading(super().step, action)
 
     def _holding_tool_reading(self, call, *args, **kwargs):

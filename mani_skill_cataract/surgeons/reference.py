@@ -61,7 +61,9 @@ from mani_skill_cataract.incision.sectors import SectorLayout, check_sector
 from mani_skill_cataract.incision.technique import TECHNIQUE_FLAGS, TechniqueRules
 from mani_skill_cataract.rotations import euler_zyx_to_matrix
 
-CONTROL_MODE = "pd_ee_delta_pose"
+CONTROL_MODE = "pd_ee_delta_pose"  # the surgeon's own actions
+# The modes it drives an env in: its own, or the joint targets those actions set (how demonstrations are recorded).
+CONTROL_MODES = (CONTROL_MODE, "pd_joint_pos")
 ENV_ID = "CataractIncision-v1"
 
 APPROACH, DESCEND, INSERT, WITHDRAW, HOLD, PRESS, RELEASE = range(7)
@@ -101,6 +103,12 @@ class SurgeonParams:
         entry_offset_m: how far inside the limbus's front edge (``r_l``) the tip meets the corneal surface;
             negative enters on the limbus (a defect).
         speed: fraction of the per-step limits (0.2 mm per axis, 2 deg) used.
+        tissue_speed: the fraction used while the blade advances in or withdraws from the eye (the incision's
+            straight line); None: ``speed``. A careful hand slows there.
+        pause_steps: steps held still at each phase change of the approach and the incision (above the entry,
+            at the entry, at the deepest point): a hand that stops to look before it goes on.
+        approach_side_m: the approach ends this far to the side of the entry's line (along the blade's width,
+            positive to the tool's left, its +y), then descends obliquely onto it: the side the hand comes from.
         chamber_margin_m: how far (vertically) every point of the sharp edges, the shoulders last, goes below
             the posterior corneal surface before the blade is withdrawn.
         overshoot_m: extra advance along the axis past that (a defect when large: too deep).
@@ -127,6 +135,9 @@ class SurgeonParams:
     blade_angle_rad: float | None = None
     entry_offset_m: float = 0.15e-3
     speed: float = 1.0
+    tissue_speed: float | None = None
+    pause_steps: int = 0
+    approach_side_m: float = 0.0
     chamber_margin_m: float = 0.1e-3
     overshoot_m: float = 0.0
     standoff_m: float = 0.8e-3
@@ -141,6 +152,12 @@ class SurgeonParams:
     def __post_init__(self):
         if self.sector is not None:
             object.__setattr__(self, "sector", check_sector(self.sector))
+        for name in ("speed", "tissue_speed"):
+            v = getattr(self, name)
+            if v is not None and not 0.0 < v <= 1.0:
+                raise ValueError(f"{name}={v} is not accepted: a fraction of the per-step limits in (0, 1]")
+        if self.pause_steps < 0:
+            raise ValueError(f"pause_steps={self.pause_steps} is not accepted: a count of steps >= 0")
 
     @classmethod
     def for_sector(cls, sector: int | str, layout: SectorLayout | None = None, **kwargs) -> "SurgeonParams":
@@ -369,7 +386,7 @@ def _plan(
     pre = entry - params.standoff_m * d
     if params.blunt_push_m > 0:
         pre = entry + params.standoff_m * rot[:, :, 2]  # above the surface along the face normal
-    high = pre.clone()
+    high = pre + params.approach_side_m * rot[:, :, 1]
     high[:, 2] = torch.maximum(pre[:, 2], geo.apex_z + params.clearance_m)
     # Tip-down 10 deg at the incision azimuth: the tool's body is above its tip during the whole approach.
     rot_high = euler_zyx_to_matrix(phi + math.pi, torch.full_like(phi, math.radians(10.0)), torch.zeros_like(phi))
@@ -432,11 +449,12 @@ class ReferenceSurgeon:
         self.env = env
         u = env.unwrapped
         mode = getattr(u, "control_mode", None)
-        if mode != CONTROL_MODE:
+        if mode not in CONTROL_MODES:
             raise ValueError(
-                f"ReferenceSurgeon needs control_mode={CONTROL_MODE!r}; this env uses control_mode={mode!r} "
+                f"ReferenceSurgeon needs control_mode in {CONTROL_MODES}; this env uses control_mode={mode!r} "
                 f"(low_poly defaults to 'pd_ee_delta_pos': pass control_mode={CONTROL_MODE!r} to gym.make)"
             )
+        self.control_mode = mode
         self.params = params or SurgeonParams()
         self.blade: BladeGeometry = u.agent.blade
         self.max_step_m = float(u.agent.MAX_STEP_TRANSLATION_M)
@@ -464,6 +482,7 @@ class ReferenceSurgeon:
         geo = build_geometry(u.eye.params, dtype=torch.float64)  # float64 on the CPU: the planner's precision
         self.plan = plan_incision(geo, self.blade, phi, p, u.technique_rules)
         self.phase = torch.full((self.num_envs,), APPROACH, dtype=torch.int64)
+        self._pause_left = torch.zeros(self.num_envs, dtype=torch.int64)
         self._fresh, self._elapsed = True, u.elapsed_steps.detach().to("cpu", copy=True)  # (ManiSkill counts in place)
         self._tremor_rng = np.random.default_rng([p.seed, 0 if seed is None else int(seed), 1])
         return self.plan
@@ -478,11 +497,12 @@ class ReferenceSurgeon:
     def _replan(self, rows: torch.Tensor) -> None:
         """Plan again for the envs ``rows`` (B,) bool alone, which began new episodes; the others go on. Each
         replan draws new jitter (seeded by their count)."""
-        plan, phase = self.plan, self.phase
+        plan, phase, pause = self.plan, self.phase, self._pause_left
         self._replans += 1
         new = self.reset(seed=self._replans)
         self.plan = IncisionPlan(**_select_rows(vars(new), rows, vars(plan)))
         self.phase = torch.where(rows, self.phase, phase)
+        self._pause_left = torch.where(rows, 0, pause)
 
     @property
     def done(self) -> torch.Tensor:
@@ -493,6 +513,14 @@ class ReferenceSurgeon:
         return [PHASE_NAMES[int(i)] for i in self.phase]
 
     def act(self) -> torch.Tensor:
+        """(num_envs, 6) the action for the current state in the env's control mode: a normalised
+        ``pd_ee_delta_pose`` action, or in ``pd_joint_pos`` the joint targets that action sets."""
+        action = self.act_ee()
+        if self.control_mode == CONTROL_MODE:
+            return action
+        return self.env.unwrapped.agent.joint_targets(action, CONTROL_MODE)
+
+    def act_ee(self) -> torch.Tensor:
         """(num_envs, 6) normalised ``pd_ee_delta_pose`` action for the current state."""
         # A new episode (the env is at step 0 and this plan was made earlier): plan again; envs reset alone since
         # the last act (a partial reset, or parallel envs' auto-reset): plan those.
@@ -531,9 +559,15 @@ class ReferenceSurgeon:
         ph = torch.where((ph == RELEASE) & near(plan.pre_entry), HOLD, ph)
         out = s_cur <= -prm.standoff_m + tol
         ph = torch.where((ph == WITHDRAW) & out, HOLD, ph)
+        # A pause at each phase change before the tool goes on (the count runs while the hand is held still).
+        stops = (ph != self.phase) & ((ph == DESCEND) | (ph == INSERT) | (ph == WITHDRAW))
+        self._pause_left = torch.where(stops, prm.pause_steps, torch.clamp(self._pause_left - 1, min=0))
         self.phase = ph
 
-        step_along = self.max_step_m * prm.speed / plan.axis.abs().amax(-1)  # per-axis limit, along the axis
+        in_tissue = (ph == INSERT) | (ph == WITHDRAW)
+        tissue_speed = prm.speed if prm.tissue_speed is None else prm.tissue_speed
+        speed = torch.where(in_tissue, tissue_speed, prm.speed).to(torch.float64)  # (B,)
+        step_along = self.max_step_m * speed / plan.axis.abs().amax(-1)  # per-axis limit, along the axis
         target_p = p.clone()
         target_r = rot.clone()
         sel = ph == APPROACH
@@ -561,11 +595,12 @@ class ReferenceSurgeon:
         # Translation: uniform scaling keeps the direction (per-axis clipping would bend the path).
         a_t = (target_p - p) / self.max_step_m
         peak = a_t.abs().amax(-1, keepdim=True)
-        a_t = a_t * torch.clamp(prm.speed / torch.clamp(peak, min=1e-12), max=1.0)
+        a_t = a_t * torch.clamp(speed[:, None] / torch.clamp(peak, min=1e-12), max=1.0)
         a_r = matrix_to_axis_angle(target_r @ rot.transpose(1, 2)) / self.max_turn_rad
         norm = torch.linalg.norm(a_r, dim=-1, keepdim=True)
-        a_r = a_r * torch.clamp(prm.speed / torch.clamp(norm, min=1e-12), max=1.0)
+        a_r = a_r * torch.clamp(speed[:, None] / torch.clamp(norm, min=1e-12), max=1.0)
         action = torch.cat([a_t, a_r], -1)
+        action[self._pause_left > 0] = 0.0
         if prm.tremor_m > 0 or prm.tremor_rad > 0:
             action += self._tremor(u)
         action[ph == HOLD] = 0.0

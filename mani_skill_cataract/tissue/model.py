@@ -329,6 +329,7 @@ class TissueModel:
         ):
             t[idx] = 0  # in place: the step's arrays are views of these
 
+    @single_threaded_on_cpu  # a copy of every bit word: on 2 threads beside PhysX's it stalled ~10 ms a step
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The cut state, each value (num_envs, D): the removed bits as int16 halves of their words (exact in the
         float32 of ManiSkill's flat state vector) and the cumulative counts. The step's load is not state: it
@@ -337,6 +338,7 @@ class TissueModel:
             removed=self.removed.clone().view(torch.int16), cut=self.cut_count.clone(), torn=self.torn_count.clone()
         )
 
+    @single_threaded_on_cpu
     def load_state_dict(self, state: dict, env_idx: torch.Tensor | None = None) -> None:
         """Restore :meth:`state_dict`'s values into all envs or ``env_idx``'s; values may be unbatched (D,) for one
         env (as replay passes them) and of any dtype that holds them exactly (float32 from a flat state vector)."""

@@ -131,11 +131,25 @@ class _FloatingChainIK:
         raise NotImplementedError
 
     def set_action(self, action: Array):
-        action = self._preprocess_action(action)
         self._step = 0
         self._start_qpos = self.qpos
+        self._target_qpos = self.joint_targets(action, self._start_qpos)
+        if self.config.use_target:
+            # Remember what the clipped joints reach, so use_target control cannot wind up outside the workspace.
+            p_t, r_t = tool_pose_from_joints(self._target_qpos.to(torch.float64))
+            self._target_pose = Pose.create_from_pq(p_t.float(), matrix_to_quaternion(r_t).float())
+        if self.config.interpolate:
+            self._step_size = (self._target_qpos - self._start_qpos) / self._sim_steps
+        else:
+            self.set_drive_targets(self._target_qpos)
+
+    def joint_targets(self, action: Array, qpos: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, 6) the joint targets ``action`` commands from joints ``qpos`` (default: the chain's now), without
+        driving anything: what this mode would send to the drives, as a ``pd_joint_pos`` action."""
+        action = self._preprocess_action(action)
+        qpos = self.qpos if qpos is None else qpos
         # float64 for the geometry: an identity command gives back the joints to ~1e-12.
-        q0 = self._start_qpos.to(torch.float64)
+        q0 = qpos.to(torch.float64)
         if self.config.use_target:
             pos, rot = (
                 self._target_pose.p.to(torch.float64),
@@ -148,15 +162,7 @@ class _FloatingChainIK:
         dpos, drot = (t.to(torch.float64) for t in self._split_delta(action))
         rot = quat_to_matrices(rotation_vector_to_quaternion(drot))[:, 0] @ rot
         q = joints_from_tool_pose(pos + dpos, rot, q0, self._q_lower, self._q_upper)
-        self._target_qpos = q.to(self._start_qpos.dtype)
-        if self.config.use_target:
-            # Remember what the clipped joints reach, so use_target control cannot wind up outside the workspace.
-            p_t, r_t = tool_pose_from_joints(q)
-            self._target_pose = Pose.create_from_pq(p_t.float(), matrix_to_quaternion(r_t).float())
-        if self.config.interpolate:
-            self._step_size = (self._target_qpos - self._start_qpos) / self._sim_steps
-        else:
-            self.set_drive_targets(self._target_qpos)
+        return q.to(qpos.dtype)
 
 
 class KeratomeEEPosController(_FloatingChainIK, PDEEPosController):

@@ -143,6 +143,7 @@ class Keratome(BaseAgent):
         self.shaft_link = links[SHAFT_LINK_NAME]
         self.handle_link = links[HANDLE_LINK_NAME]
         self._sharp_points_local: dict[int, torch.Tensor] = {}
+        self._target_controllers: dict = {}  # control mode -> a controller that only computes joint targets
 
     @property
     def tcp_pose(self) -> Pose:
@@ -165,6 +166,23 @@ class Keratome(BaseAgent):
     @property
     def tcp_pos(self) -> torch.Tensor:
         return self.tcp_raw_pose[:, :3]
+
+    def joint_targets(self, action: torch.Tensor, control_mode: str = "pd_ee_delta_pose") -> torch.Tensor:
+        """(num_envs, 6) the ``pd_joint_pos`` action that does what ``action`` in ``control_mode`` (an end-effector
+        mode) does from the tool's current joints: the same drive targets, so the same motion. Demonstrations made
+        in any mode are recorded in ``pd_joint_pos``, the mode ManiSkill's replay converts from."""
+        controller = self._target_controllers.get(control_mode)
+        if controller is None:
+            config = self._controller_configs.get(control_mode, {}).get("arm")
+            if not hasattr(config, "controller_cls") or not hasattr(config.controller_cls, "joint_targets"):
+                modes = [
+                    m for m, c in self._controller_configs.items() if hasattr(c["arm"].controller_cls, "joint_targets")
+                ]
+                raise ValueError(f"control_mode={control_mode!r} has no joint targets to convert; use one of {modes}")
+            # Built apart from the agent's own controllers, so it never sets the drives' properties or targets.
+            controller = config.controller_cls(config, self.robot, self._control_freq, scene=self.scene)
+            self._target_controllers[control_mode] = controller
+        return controller.joint_targets(torch.as_tensor(action, device=self.device))
 
     def sharp_edge_points_world(self, n_per_edge: int, tcp_raw_pose: torch.Tensor | None = None) -> torch.Tensor:
         """(num_envs, 2 * n_per_edge - 1, 3) world positions of points along the sharp edges (tip first).
