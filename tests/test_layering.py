@@ -12,8 +12,9 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "mani_skill_cataract"
 ROOT = PACKAGE.name
 
-# What each subpackage (or top-level module) may import from the package, beside itself. Anything not listed
-# here is above every layer (the registering root, surgeons, examples, tools, replay).
+# What each subpackage (or top-level module) may import from the package, beside itself. The surgeons and the
+# demonstrations drive envs through gym.make and their public attributes, so they import no env module. Anything
+# not listed here is above every layer (the registering root, examples, tools, replay).
 ALLOWED = {
     "paths": set(),
     "rotations": set(),
@@ -24,8 +25,10 @@ ALLOWED = {
     "reward": set(),
     "incision": {"anatomy", "tissue", "rotations"},
     "envs": {"anatomy", "agents", "tissue", "incision", "reward", "rendering", "rotations", "paths"},
+    "surgeons": {"anatomy", "agents", "incision", "rotations", "paths"},
+    "demos": {"anatomy", "agents", "incision", "surgeons", "paths"},
 }
-BELOW_ENVS = set(ALLOWED) - {"envs"}
+BELOW_ENVS = set(ALLOWED) - {"envs", "surgeons", "demos"}
 
 
 def module_name(path: Path) -> tuple[str, bool]:
@@ -102,7 +105,9 @@ def test_each_layer_imports_only_the_layers_below_it():
         for m, deps in graph.items()
         if layer(m) in ALLOWED
         for d in deps
-        if layer(d) != layer(m) and layer(d) not in ALLOWED[layer(m)]
+        if layer(d) != layer(m)
+        and layer(d) not in ALLOWED[layer(m)]
+        and not (m.endswith(".__main__") and layer(d) == "(root)")  # a command registers the envs
     )
     assert not wrong, wrong
 
