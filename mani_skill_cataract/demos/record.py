@@ -25,24 +25,14 @@ from tqdm import tqdm
 from mani_skill_cataract.anatomy.meshes import STAGES
 from mani_skill_cataract.demos.files import QUALIFIED_ENV_ID, copy_compressed, set_paths, write_json
 from mani_skill_cataract.incision.technique import TECHNIQUE_FLAGS
+from mani_skill_cataract.incision.tracker import WOUND_INDEX_KEYS, WOUND_VALUE_KEYS
 from mani_skill_cataract.surgeons.profiles import SurgeonProfile, surgeon
 from mani_skill_cataract.surgeons.reference import DEFAULT_MAX_STEPS, ReferenceSurgeon
 
 RECORD_CONTROL_MODE = "pd_joint_pos"
 MAX_ATTEMPTS_PER_EPISODE = 4  # successful-only sets give up past this many tries per kept episode
 # info entries an episode's summary keeps (scalars per env), beside its flags
-SUMMARY_KEYS = (
-    "sector",
-    "target_sector",
-    "half",
-    "wound_phi_deg",
-    "entry_inside_limbus_mm",
-    "external_width_mm",
-    "internal_width_mm",
-    "tunnel_length_mm",
-    "chamber_depth_mm",
-    "perforations",
-)
+SUMMARY_KEYS = WOUND_INDEX_KEYS + WOUND_VALUE_KEYS + ("target_sector", "chamber_depth_mm")
 
 
 def set_name(surgeon_name: str, stage: str) -> str:
