@@ -1,0 +1,822 @@
+"""PPO baseline for the incision phase of cataract surgery (``CataractIncision-v1`` and its two curriculum stages).
+
+One file in the style of CleanRL's ``ppo_continuous_action.py`` and ManiSkill's ``examples/baselines/ppo``: state or
+pixel observations, the same script on a CPU (worker processes) and on a GPU (ManiSkill's batched simulation), the
+low-poly -> high-poly curriculum, evaluation per target sector, checkpoints, fine-tuning and resuming.
+
+    python baselines/ppo.py                                  # state, CataractIncisionLowPoly-v1, 2 CPU workers
+    python baselines/ppo.py --curriculum                     # low poly until it succeeds, then high poly
+    python baselines/ppo.py --obs-mode rgb --num-envs 2      # three 128x128 cameras + tcp pose + edge distance
+    python baselines/ppo.py --sim-backend physx_cuda --num-envs 512 --num-steps 100 --num-minibatches 32
+    python baselines/ppo.py --resume runs/<run>/ckpt_<step>.pt
+    tensorboard --logdir runs
+
+Autoreset: gymnasium 1.x vector envs default to next-step autoreset (the step after an episode's end returns the
+reset observation with a zero reward and ignores the action), while ManiSkill's GPU ``ManiSkillVectorEnv`` always
+resets in the same step and hands over the final observation. The CPU vector envs are asked for same-step autoreset
+too, so both backends give the learner one convention: every stored transition is real, and a time-limit
+truncation bootstraps from the final observation's value (:func:`compute_gae`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+import imageio
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+from torch.distributions.normal import Normal
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from mani_skill_cataract.incision import SECTOR_NAMES
+
+PLUGIN = "mani_skill_cataract"
+CURRICULUM = ("CataractIncisionLowPoly-v1", "CataractIncisionHighPoly-v1")
+CAMERAS = ("top", "side", "corner")
+VIDEO_CAMERA = "top"
+VIDEO_FPS = 20  # the task's control frequency: videos play in real time
+RECORDED = ("success", "fail", "sector", "in_target_sector")  # info read per evaluation step, with technique_*
+
+
+@dataclass
+class Args:
+    exp_name: str = "ppo"
+    """name of the experiment; the run folder is runs/<env or curriculum>__<exp_name>__<seed>__<unix time>"""
+    seed: int = 1
+    """seed of torch and of the training and evaluation episodes"""
+    cuda: bool = True
+    """run the learner on CUDA when it is available"""
+    runs_dir: str = "runs"
+    """folder of the run folders (TensorBoard logs, checkpoints, videos, the final evaluation)"""
+    save_model: bool = True
+    """save a checkpoint at every evaluation and at the end"""
+    capture_video: bool = False
+    """save a top-camera video of each target sector's first evaluation episode under the run's videos/"""
+
+    env_id: str = "CataractIncisionLowPoly-v1"
+    """task to train (ignored with --curriculum); any of CataractIncision-v1 and its stage ids"""
+    curriculum: bool = False
+    """train CataractIncisionLowPoly-v1, then switch the same policy and optimizer to CataractIncisionHighPoly-v1"""
+    curriculum_threshold: float = 0.8
+    """evaluation success rate (first terminal event) of the low-poly stage that moves the curriculum on"""
+    curriculum_steps: int = 500_000
+    """most env steps spent on the low-poly stage before moving on regardless"""
+    obs_mode: Literal["state", "rgb"] = "state"
+    """state: ManiSkill's flat state vector; rgb: the top, side and corner cameras + tcp pose + edge distance"""
+    sensor_size: int = 128
+    """width and height (pixels) of the cameras with --obs-mode rgb; smaller is faster (tests use 16)"""
+    observe_target: bool = False
+    """add the target sector's one-hot to the observation (the task does not need the target to succeed)"""
+    reward_mode: Literal["normalized_dense", "dense", "sparse"] = "normalized_dense"
+    """reward of the task; normalized_dense keeps every step's reward within [-1, 1]"""
+    max_episode_steps: int | None = None
+    """episode time limit in steps (None: the task's 200 steps at 20 Hz, 10 s)"""
+
+    sim_backend: Literal["physx_cpu", "physx_cuda"] = "physx_cpu"
+    """physx_cpu: one env per worker process; physx_cuda: ManiSkill's batched GPU simulation"""
+    num_envs: int = 2
+    """parallel training envs: CPU worker processes (1: in this process) or GPU sub-scenes"""
+    num_eval_envs: int = 8
+    """parallel evaluation envs on the GPU (the CPU evaluates one episode at a time)"""
+
+    total_timesteps: int = 1_000_000
+    """env steps of the whole run (all curriculum stages together)"""
+    learning_rate: float = 3e-4
+    """Adam's learning rate"""
+    num_steps: int = 1024
+    """steps per env and rollout: with 2 envs, 2048 transitions, about ten 200-step episodes"""
+    gamma: float = 0.99
+    """discount: a horizon of about 100 steps (5 s) for 200-step episodes (ManiSkill's 0.8 suits 50-step tasks)"""
+    gae_lambda: float = 0.95
+    """lambda of generalized advantage estimation"""
+    num_minibatches: int = 8
+    """minibatches per epoch (2048 transitions -> 256 each by default)"""
+    update_epochs: int = 10
+    """epochs over each rollout"""
+    norm_adv: bool = True
+    """normalize advantages per minibatch"""
+    clip_coef: float = 0.2
+    """surrogate clipping coefficient"""
+    clip_vloss: bool = False
+    """clip the value loss as the PPO paper does"""
+    ent_coef: float = 0.0
+    """entropy bonus coefficient (the learned log-std keeps exploration)"""
+    vf_coef: float = 0.5
+    """value loss coefficient"""
+    max_grad_norm: float = 0.5
+    """gradient norm clip"""
+    target_kl: float | None = 0.1
+    """stop an update's epochs once the approximate KL divergence exceeds it (None: never)"""
+
+    eval_freq: int = 20_000
+    """evaluate (and checkpoint) every this many env steps"""
+    num_eval_episodes: int = 2
+    """deterministic evaluation episodes per target sector (six sectors)"""
+    final_eval_episodes: int = 10
+    """deterministic episodes per target sector of the final evaluation"""
+    checkpoint: str | None = None
+    """fine-tune from the policy of this checkpoint (weights and observation statistics; a fresh optimizer)"""
+    resume: str | None = None
+    """resume the run of this checkpoint: policy, optimizer, env step, curriculum stage, RNG, its run folder"""
+
+
+# ------------------------------------------------------------------------------------------------------ observations
+def qualified(env_id: str) -> str:
+    """``package:EnvId``, so that gymnasium imports the plugin wherever the env is made (worker processes too)."""
+    return env_id if ":" in env_id else f"{PLUGIN}:{env_id}"
+
+
+def state_extras(args: Args) -> tuple[str, ...]:
+    # An explicit order: gymnasium's Dict space sorts its keys, ManiSkill's batched obs keep insertion order.
+    return ("tcp_pose", "edge_to_eye_distance_m") + (("target_sector",) if args.observe_target else ())
+
+
+def policy_obs(obs: Any, args: Args, device: torch.device) -> dict[str, torch.Tensor]:
+    """The policy's input from a batch of ManiSkill observations (numpy from CPU workers or torch from the GPU).
+
+    ``state``: float (B, D); with pixels also ``rgb``: uint8 (B, 3 * cameras, H, W), the cameras along channels.
+    """
+    if args.obs_mode == "state":
+        return dict(state=torch.as_tensor(obs, device=device).float())
+    extra = obs["extra"]
+    state = [torch.as_tensor(extra[k], device=device).float().flatten(1) for k in state_extras(args)]
+    rgb = [torch.as_tensor(obs["sensor_data"][cam]["rgb"], device=device) for cam in CAMERAS]
+    return dict(state=torch.cat(state, 1), rgb=torch.cat(rgb, -1).permute(0, 3, 1, 2).contiguous())
+
+
+def stack_obs(items: list) -> Any:
+    """One batch from a list of single observations (nested dicts of arrays)."""
+    if isinstance(items[0], dict):
+        return {k: stack_obs([item[k] for item in items]) for k in items[0]}
+    return np.stack(items)
+
+
+def env_kwargs(args: Args, *, video: bool = False) -> dict:
+    kwargs: dict[str, Any] = dict(obs_mode=args.obs_mode, reward_mode=args.reward_mode, sim_backend=args.sim_backend)
+    if args.max_episode_steps is not None:
+        kwargs["max_episode_steps"] = args.max_episode_steps
+    if args.observe_target:
+        kwargs["observe_target"] = True
+    if args.obs_mode == "rgb":
+        kwargs["sensor_configs"] = dict(width=args.sensor_size, height=args.sensor_size)
+    elif video:
+        kwargs["render_mode"] = "rgb_array"  # a render mode makes the env draw the wound; frames come from a sensor
+    else:
+        kwargs["render_backend"] = "none"  # state alone: no renderer to start
+    return kwargs
+
+
+def _cpu_env_fn(env_id: str, kwargs: dict):
+    # A closure, pickled by value (cloudpickle) into the worker: it needs only gymnasium, ManiSkill and the plugin.
+    def make():
+        torch.set_num_threads(1)  # one core per worker; the env's tensors are tiny
+        return CPUGymWrapper(gym.make(env_id, **kwargs))
+
+    return make
+
+
+@dataclass
+class Finished:
+    """Episodes that ended in a step: which envs, their final observations and infos (rows in env order)."""
+
+    mask: torch.Tensor
+    obs: dict[str, torch.Tensor]
+    info: dict[str, np.ndarray]
+
+
+class TrainEnvs:
+    """The training envs of either backend behind one interface: torch actions in, torch observations out on the
+    learner's device, same-step autoreset.
+
+    CPU (``physx_cpu``): ``num_envs`` worker processes, gymnasium's ``AsyncVectorEnv`` (forkserver) over
+    ``CPUGymWrapper`` envs, or one env in this process (``SyncVectorEnv``) for ``num_envs=1``. GPU (``physx_cuda``):
+    one batched ManiSkill env in ``ManiSkillVectorEnv``.
+    """
+
+    def __init__(self, args: Args, env_id: str, device: torch.device):
+        self.args, self.device, self.num_envs = args, device, args.num_envs
+        kwargs = env_kwargs(args)
+        self.gpu = args.sim_backend == "physx_cuda"
+        if self.gpu:
+            env = gym.make(qualified(env_id), num_envs=args.num_envs, **kwargs)
+            self.envs = ManiSkillVectorEnv(env, args.num_envs, ignore_terminations=False, record_metrics=False)
+        else:
+            fns = [_cpu_env_fn(qualified(env_id), kwargs) for _ in range(args.num_envs)]
+            if args.num_envs == 1:
+                self.envs = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+            else:
+                self.envs = AsyncVectorEnv(fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
+        assert self.envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP, "compute_gae assumes same-step resets"
+        space = self.envs.single_action_space
+        self.low = torch.as_tensor(space.low, device=device)
+        self.high = torch.as_tensor(space.high, device=device)
+        self.action_dim = int(np.prod(space.shape))
+
+    def reset(self, seed: int) -> dict[str, torch.Tensor]:
+        obs, _ = self.envs.reset(seed=seed)
+        return policy_obs(obs, self.args, self.device)
+
+    def step(self, action: torch.Tensor):
+        """(obs, reward, terminated, truncated, finished or None); obs of an env that just ended is its reset one."""
+        action = torch.clamp(action, self.low, self.high)
+        if self.gpu:
+            obs, reward, terminated, truncated, infos = self.envs.step(action.to(self.envs.device))
+        else:
+            obs, reward, terminated, truncated, infos = self.envs.step(action.cpu().numpy())
+        reward = torch.as_tensor(reward, device=self.device).float()
+        terminated = torch.as_tensor(terminated, device=self.device).bool()
+        truncated = torch.as_tensor(truncated, device=self.device).bool()
+        done = terminated | truncated
+        finished = None
+        if bool(done.any()):
+            finished = self._finished(infos, done)
+        return policy_obs(obs, self.args, self.device), reward, terminated, truncated, finished
+
+    def _finished(self, infos: dict, done: torch.Tensor) -> Finished:
+        if self.gpu:
+            mask = done.to(infos["_final_info"].device)
+            final_obs = _index_tree(infos["final_observation"], mask)
+            info = {
+                k: v[mask].cpu().numpy()
+                for k, v in infos["final_info"].items()
+                if isinstance(v, torch.Tensor) and v.ndim >= 1 and v.shape[0] == self.num_envs
+            }
+        else:
+            rows = np.flatnonzero(done.cpu().numpy())
+            final_obs = stack_obs([infos["final_obs"][i] for i in rows])
+            info = {k: v[rows] for k, v in infos["final_info"].items() if not k.startswith("_")}
+        return Finished(done, policy_obs(final_obs, self.args, self.device), info)
+
+    def close(self):
+        self.envs.close()
+
+
+def _index_tree(tree: Any, mask: torch.Tensor) -> Any:
+    return {k: _index_tree(v, mask) for k, v in tree.items()} if isinstance(tree, dict) else tree[mask]
+
+
+# ------------------------------------------------------------------------------------------------------ the agent
+def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Module:
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, bias)
+    return layer
+
+
+def mlp(in_dim: int, out_dim: int, out_std: float, hidden: int = 256, layers: int = 3) -> nn.Sequential:
+    dims = [in_dim] + [hidden] * layers
+    body = [m for a, b in zip(dims, dims[1:]) for m in (layer_init(nn.Linear(a, b)), nn.Tanh())]
+    return nn.Sequential(*body, layer_init(nn.Linear(hidden, out_dim), std=out_std))
+
+
+class RunningNorm(nn.Module):
+    """Running mean and variance of the state (buffers: saved with the policy), clipped standardisation.
+
+    The state mixes metres (~1e-2), quaternions (~1) and voxel counts (~1e3); unscaled, the counts would swamp
+    the pose."""
+
+    def __init__(self, dim: int, clip: float = 10.0):
+        super().__init__()
+        self.clip = clip
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.tensor(1e-4))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.reshape(-1, x.shape[-1]).double()
+        n, mean, var = x.shape[0], x.mean(0), x.var(0, unbiased=False)
+        total = self.count + n
+        delta = mean - self.mean
+        m2 = self.var * self.count + var * n + delta**2 * self.count * n / total
+        self.mean += (delta * n / total).float()
+        self.var.copy_((m2 / total).float())
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x - self.mean) / torch.sqrt(self.var + 1e-8)).clamp(-self.clip, self.clip)
+
+
+class ImageEncoder(nn.Module):
+    """A small CNN over the cameras stacked along channels (uint8 in, 256 features out); any size from 16 pixels."""
+
+    out_dim = 256
+
+    def __init__(self, image_shape: tuple[int, int, int]):
+        super().__init__()
+        c = image_shape[0]
+        self.convs = nn.Sequential(
+            layer_init(nn.Conv2d(c, 32, 8, stride=4, padding=2)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(32, 64, 4, stride=2, padding=1)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(64, 64, 3, stride=2, padding=1)),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            n = self.convs(torch.zeros(1, *image_shape)).shape[1]
+        self.fc = nn.Sequential(layer_init(nn.Linear(n, self.out_dim)), nn.ReLU())
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.convs(rgb.float() / 255.0))
+
+
+class Agent(nn.Module):
+    """Gaussian actor and critic, 3 x 256 Tanh MLPs on the standardised state (and, with pixels, on a shared CNN's
+    features), a learned state-independent log-std."""
+
+    def __init__(self, state_dim: int, action_dim: int, image_shape: tuple[int, int, int] | None = None):
+        super().__init__()
+        self.config = dict(state_dim=state_dim, action_dim=action_dim, image_shape=image_shape)
+        self.state_norm = RunningNorm(state_dim)
+        self.encoder = ImageEncoder(image_shape) if image_shape is not None else None
+        features = state_dim + (ImageEncoder.out_dim if image_shape is not None else 0)
+        self.critic = mlp(features, 1, out_std=1.0)
+        self.actor_mean = mlp(features, action_dim, out_std=0.01 * math.sqrt(2))
+        # std 1 at the start (CleanRL): ManiSkill's -0.5 (std 0.6) explored too little here in a short trial
+        self.actor_logstd = nn.Parameter(torch.zeros(1, action_dim))
+
+    def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        x = self.state_norm(obs["state"])
+        return x if self.encoder is None else torch.cat([self.encoder(obs["rgb"]), x], 1)
+
+    def get_value(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.critic(self.features(obs)).squeeze(-1)
+
+    def act(self, obs: dict[str, torch.Tensor], deterministic: bool = False) -> torch.Tensor:
+        mean = self.actor_mean(self.features(obs))
+        return mean if deterministic else Normal(mean, self.actor_logstd.exp().expand_as(mean)).sample()
+
+    def get_action_and_value(self, obs: dict[str, torch.Tensor], action: torch.Tensor | None = None):
+        x = self.features(obs)
+        mean = self.actor_mean(x)
+        dist = Normal(mean, self.actor_logstd.exp().expand_as(mean))
+        if action is None:
+            action = dist.sample()
+        return action, dist.log_prob(action).sum(1), dist.entropy().sum(1), self.critic(x).squeeze(-1)
+
+
+def make_agent(obs: dict[str, torch.Tensor], action_dim: int) -> Agent:
+    image_shape = tuple(obs["rgb"].shape[1:]) if "rgb" in obs else None
+    return Agent(obs["state"].shape[1], action_dim, image_shape)
+
+
+# ------------------------------------------------------------------------------------------------------ advantages
+def next_state_values(
+    values: torch.Tensor, last_value: torch.Tensor, dones: torch.Tensor, final_values: torch.Tensor
+) -> torch.Tensor:
+    """(T, N) values of the states a rollout's actions led to, with same-step autoreset.
+
+    While an episode goes on, the next stored observation's value (``last_value``, (N,): of the observation after
+    the rollout); where it ended, ``final_values``: of its final observation after a time-limit truncation, zero
+    after a termination (success or failure), since the next stored observation already starts a new episode.
+    """
+    following = torch.cat([values[1:], last_value[None]], 0)
+    return following * (1.0 - dones) + final_values
+
+
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    dones: torch.Tensor,
+    gamma: float,
+    gae_lambda: float,
+) -> torch.Tensor:
+    """Generalized advantage estimates (T, N) of a rollout with same-step autoreset.
+
+    ``next_values[t]``: the value of the state the action at ``t`` led to (:func:`next_state_values`). ``dones[t]``
+    (terminated or truncated) cuts the recursion: the next stored observation then starts a new episode.
+    """
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(rewards.shape[0])):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * gae_lambda * (1.0 - dones[t]) * last
+        advantages[t] = last
+    return advantages
+
+
+# ------------------------------------------------------------------------------------------------------ evaluation
+def episode_outcome(record: dict[str, Any]) -> dict[str, Any]:
+    """One evaluation episode judged at its first terminal event (success, failure or the time limit).
+
+    ``record`` holds one env's per-step arrays: ``success``, ``fail``, ``truncated``, ``reward``, ``sector``,
+    ``in_target_sector`` and any ``technique_<flag>``, and its scalar ``target_sector``. The arrays may run on past
+    the episode's end (a batched env without autoreset keeps stepping); what comes after the first event does not
+    count, unlike ManiSkill's ``success_once``, which counts a success reached after a failure.
+    """
+    success, fail, truncated = (np.asarray(record[k], dtype=bool) for k in ("success", "fail", "truncated"))
+    events = np.flatnonzero(success | fail | truncated)
+    end = int(events[0]) if len(events) else len(success) - 1
+    outcome = dict(
+        target_sector=int(record["target_sector"]),
+        success=bool(success[end]),
+        fail=bool(fail[end]),
+        timeout=not (success[end] or fail[end]),
+        length=end + 1,
+        ret=float(np.sum(np.asarray(record["reward"])[: end + 1])),
+        sector=int(record["sector"][end]),
+        in_target_sector=bool(record["in_target_sector"][end]),
+    )
+    outcome.update({k: bool(v[end]) for k, v in record.items() if k.startswith("technique_")})
+    return outcome
+
+
+def summarize(outcomes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Rates and means over evaluation episodes (:func:`episode_outcome`), JSON-ready."""
+
+    def mean(key: str, items: list[dict] = outcomes) -> float:
+        return float(np.mean([o[key] for o in items])) if items else float("nan")  # nan: no episode of that kind
+
+    summary: dict[str, Any] = dict(
+        episodes=len(outcomes),
+        success_rate=mean("success"),
+        fail_rate=mean("fail"),
+        timeout_rate=mean("timeout"),
+        episode_return=mean("ret"),
+        episode_length=mean("length"),
+        in_target_sector_rate=mean("in_target_sector"),
+    )
+    summary["technique_rate"] = {k[len("technique_") :]: mean(k) for k in outcomes[0] if k.startswith("technique_")}
+    sectors = np.array([o["sector"] for o in outcomes])
+    names = dict(enumerate(SECTOR_NAMES)) | {-1: "none"}  # -1: no wound
+    summary["wound_sector"] = {name: float(np.mean(sectors == s)) for s, name in names.items()}
+    summary["success_rate_by_target"] = {
+        name: mean("success", [o for o in outcomes if o["target_sector"] == s]) for s, name in enumerate(SECTOR_NAMES)
+    }
+    return summary
+
+
+class Evaluator:
+    """Deterministic (mean action) episodes for each target sector, on fixed seeds so evaluations compare.
+
+    A ManiSkill env of its own without autoreset: one env on the CPU, ``num_eval_envs`` sub-scenes on the GPU.
+    """
+
+    def __init__(self, args: Args, env_id: str, device: torch.device):
+        self.args, self.device = args, device
+        self.num_envs = args.num_eval_envs if args.sim_backend == "physx_cuda" else 1
+        kwargs = env_kwargs(args, video=args.capture_video)
+        self.env = gym.make(qualified(env_id), num_envs=self.num_envs, **kwargs)
+        self.seed = args.seed + 1_000_000  # away from the training episodes' seeds
+
+    @torch.no_grad()
+    def run(self, agent: Agent, episodes: int, video_dir: Path | None = None) -> tuple[dict, list[dict]]:
+        """(summary, outcomes) of ``episodes`` episodes per target sector; videos of each sector's first episode."""
+        outcomes = []
+        for target in range(len(SECTOR_NAMES)):
+            for start in range(0, episodes, self.num_envs):
+                seeds = [self.seed + 1000 * target + start + j for j in range(self.num_envs)]
+                frames = [] if video_dir is not None and start == 0 else None
+                records = self._episodes(agent, target, seeds, frames)
+                outcomes += [episode_outcome(r) for r in records[: episodes - start]]
+                if frames:
+                    video_dir.mkdir(parents=True, exist_ok=True)
+                    imageio.mimsave(video_dir / f"{SECTOR_NAMES[target]}.mp4", frames, fps=VIDEO_FPS)
+        return summarize(outcomes), outcomes
+
+    def _episodes(self, agent: Agent, target: int, seeds: list[int], frames: list | None) -> list[dict]:
+        seed = seeds if self.num_envs > 1 else seeds[0]
+        obs, _ = self.env.reset(seed=seed, options=dict(target_sector=target))
+        space = self.env.unwrapped.single_action_space
+        low, high = torch.as_tensor(space.low, device=self.device), torch.as_tensor(space.high, device=self.device)
+        if frames is not None:
+            frames.append(self._frame(obs))
+        steps: list[dict[str, np.ndarray]] = []
+        ended = np.zeros(self.num_envs, dtype=bool)
+        while not ended.all():
+            action = agent.act(policy_obs(obs, self.args, self.device), deterministic=True).clamp(low, high)
+            obs, reward, _, truncated, info = self.env.step(action.to(self.env.unwrapped.device))
+            if frames is not None and not ended[0]:
+                frames.append(self._frame(obs))
+            kept = dict(reward=reward, truncated=truncated) | {k: v for k, v in info.items() if k in RECORDED}
+            kept |= {k: v for k, v in info.items() if k.startswith("technique_")}
+            steps.append({k: torch.as_tensor(v).cpu().numpy().reshape(self.num_envs) for k, v in kept.items()})
+            ended |= steps[-1]["success"] | steps[-1]["fail"] | steps[-1]["truncated"]
+        return [
+            dict({k: np.array([s[k][j] for s in steps]) for k in steps[0]}, target_sector=target)
+            for j in range(self.num_envs)
+        ]
+
+    def _frame(self, obs: Any) -> np.ndarray:
+        if self.args.obs_mode == "rgb":
+            image = obs["sensor_data"][VIDEO_CAMERA]["rgb"]
+        else:
+            image = self.env.unwrapped.get_sensor_images()[VIDEO_CAMERA]["rgb"]
+        return image[0].cpu().numpy()
+
+    def close(self):
+        self.env.close()
+
+
+def log_summary(writer: SummaryWriter, prefix: str, summary: dict, step: int) -> None:
+    for key, value in summary.items():
+        if isinstance(value, dict):
+            log_summary(writer, f"{prefix}/{key}", value, step)
+        else:
+            writer.add_scalar(f"{prefix}/{key}", value, step)
+
+
+# ------------------------------------------------------------------------------------------------------ checkpoints
+def save_checkpoint(path: Path, agent: Agent, optimizer: torch.optim.Optimizer, progress: dict, args: Args) -> None:
+    rng = dict(torch=torch.get_rng_state())
+    if torch.cuda.is_available():
+        rng["cuda"] = torch.cuda.get_rng_state_all()
+    torch.save(
+        dict(
+            agent=agent.state_dict(),
+            agent_config=agent.config,
+            optimizer=optimizer.state_dict(),
+            progress=progress,
+            rng=rng,
+            args=asdict(args),
+        ),
+        path,
+    )
+
+
+def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> dict:
+    return torch.load(path, map_location=device, weights_only=True)
+
+
+def load_agent(path: str | Path, device: torch.device | str = "cpu") -> Agent:
+    """The policy of a checkpoint, ready to act (``agent.act(policy_obs(obs, args, device), deterministic=True)``)."""
+    ckpt = load_checkpoint(path, device)
+    config = dict(ckpt["agent_config"])
+    config["image_shape"] = tuple(config["image_shape"]) if config["image_shape"] is not None else None
+    agent = Agent(**config).to(device)
+    agent.load_state_dict(ckpt["agent"])
+    return agent
+
+
+# ------------------------------------------------------------------------------------------------------ training
+@dataclass
+class RunResult:
+    """What a run leaves behind, for scripts and tests."""
+
+    run_dir: Path
+    agent: Agent
+    optimizer: torch.optim.Optimizer
+    env_id: str
+    phase: int
+    start_step: int
+    global_step: int
+    optimizer_steps: int
+    sps: float
+    final: dict
+    evaluations: list[dict] = field(default_factory=list)
+    losses: list[dict] = field(default_factory=list)
+
+
+def train(args: Args) -> RunResult:
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    stages = CURRICULUM if args.curriculum else (args.env_id,)
+    if args.resume and args.checkpoint:
+        raise ValueError("give --resume (go on with a run) or --checkpoint (a new run from a policy), not both")
+    if args.num_envs * args.num_steps % args.num_minibatches:
+        raise ValueError(f"--num-minibatches {args.num_minibatches} must divide num_envs * num_steps")
+    resumed = load_checkpoint(args.resume, device) if args.resume else None
+    if resumed is not None:
+        progress = dict(resumed["progress"])
+        run_dir = Path(args.resume).parent
+        if progress["phase"] >= len(stages):
+            raise ValueError(f"{args.resume} is in curriculum stage {progress['phase']}: resume it with --curriculum")
+    else:
+        torch.manual_seed(args.seed)
+        stem = "curriculum" if args.curriculum else args.env_id
+        run_name = f"{stem}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        progress = dict(
+            run_name=run_name,
+            global_step=0,
+            phase=0,
+            phase_start_step=0,
+            next_eval_step=args.eval_freq,
+            optimizer_steps=0,
+        )
+        run_dir = Path(args.runs_dir) / run_name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+    )
+
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    start_step = progress["global_step"]
+    agent = optimizer = None
+    evaluations, losses = [], []
+    train_time = 0.0
+    bar = tqdm(total=args.total_timesteps, initial=start_step, unit="step", dynamic_ncols=True)
+
+    while True:
+        phase = progress["phase"]
+        env_id = stages[phase]
+        envs = TrainEnvs(args, env_id, device)
+        evaluator = Evaluator(args, env_id, device)
+        next_obs = envs.reset(seed=args.seed + progress["global_step"])
+        if agent is None:
+            agent = make_agent(next_obs, envs.action_dim).to(device)
+            optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+            if resumed is not None:
+                agent.load_state_dict(resumed["agent"])
+                optimizer.load_state_dict(resumed["optimizer"])
+                torch.set_rng_state(resumed["rng"]["torch"].cpu())
+                if "cuda" in resumed["rng"] and torch.cuda.is_available():
+                    torch.cuda.set_rng_state_all([s.cpu() for s in resumed["rng"]["cuda"]])
+            elif args.checkpoint:
+                agent.load_state_dict(load_checkpoint(args.checkpoint, device)["agent"])
+            buffers = {
+                k: torch.zeros((args.num_steps,) + v.shape, dtype=v.dtype, device=device) for k, v in next_obs.items()
+            }
+            actions = torch.zeros((args.num_steps, args.num_envs, envs.action_dim), device=device)
+            logprobs, rewards, dones, values = (
+                torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(4)
+            )
+        episode_return = torch.zeros(args.num_envs, device=device)
+        episode_length = torch.zeros(args.num_envs, device=device)
+        switch = False
+        writer.add_scalar("curriculum/phase", phase, progress["global_step"])
+
+        while progress["global_step"] < args.total_timesteps and not switch:
+            tick = time.perf_counter()
+            finished_stats = []
+            final_values = torch.zeros((args.num_steps, args.num_envs), device=device)
+            # ---- rollout
+            for step in range(args.num_steps):
+                for k, v in next_obs.items():
+                    buffers[k][step] = v
+                with torch.no_grad():
+                    action, logprob, _, value = agent.get_action_and_value(next_obs)
+                actions[step], logprobs[step], values[step] = action, logprob, value
+                next_obs, reward, terminated, truncated, finished = envs.step(action)
+                rewards[step], dones[step] = reward, (terminated | truncated).float()
+                episode_return += reward
+                episode_length += 1
+                if finished is not None:
+                    bootstrap = truncated & ~terminated  # a time limit, not an end of the task: the state has a value
+                    if bool(bootstrap.any()):
+                        with torch.no_grad():
+                            final = agent.get_value(finished.obs)
+                        final_values[step, bootstrap] = final[bootstrap[finished.mask]]
+                    finished_stats.append(
+                        dict(
+                            ret=episode_return[finished.mask].cpu().numpy(),
+                            length=episode_length[finished.mask].cpu().numpy(),
+                            success=finished.info["success"],
+                            fail=finished.info["fail"],
+                        )
+                    )
+                    episode_return[finished.mask] = 0
+                    episode_length[finished.mask] = 0
+            progress["global_step"] += batch_size
+
+            # ---- advantages
+            with torch.no_grad():
+                next_values = next_state_values(values, agent.get_value(next_obs), dones, final_values)
+                advantages = compute_gae(rewards, values, next_values, dones, args.gamma, args.gae_lambda)
+                returns = advantages + values
+
+            # ---- update
+            b_obs = {k: v.reshape((batch_size,) + v.shape[2:]) for k, v in buffers.items()}
+            b_actions, b_logprobs = actions.reshape(batch_size, -1), logprobs.reshape(-1)
+            b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
+            clipfracs = []
+            for _ in range(args.update_epochs):
+                order = torch.randperm(batch_size, device=device)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = order[start : start + minibatch_size]
+                    _, newlogprob, entropy, newvalue = agent.get_action_and_value(
+                        {k: v[mb] for k, v in b_obs.items()}, b_actions[mb]
+                    )
+                    logratio = newlogprob - b_logprobs[mb]
+                    ratio = logratio.exp()
+                    with torch.no_grad():
+                        approx_kl = ((ratio - 1) - logratio).mean()  # http://joschu.net/blog/kl-approx.html
+                        clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+                    mb_adv = b_advantages[mb]
+                    if args.norm_adv:
+                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg_loss = torch.max(
+                        -mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                    ).mean()
+                    if args.clip_vloss:
+                        clipped = b_values[mb] + torch.clamp(newvalue - b_values[mb], -args.clip_coef, args.clip_coef)
+                        v_loss = 0.5 * torch.max((newvalue - b_returns[mb]) ** 2, (clipped - b_returns[mb]) ** 2).mean()
+                    else:
+                        v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
+                    entropy_loss = entropy.mean()
+                    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                    progress["optimizer_steps"] += 1
+                if args.target_kl is not None and approx_kl > args.target_kl:
+                    break
+            # The state statistics change only between iterations: the rollout's log-probs and the update above
+            # saw the same standardisation, so the first epoch's ratios start at exactly 1.
+            agent.state_norm.update(buffers["state"])
+            train_time += time.perf_counter() - tick
+
+            # ---- logging
+            step_now = progress["global_step"]
+            var_y = b_returns.var()
+            explained_var = float("nan") if var_y == 0 else float(1 - (b_returns - b_values).var() / var_y)
+            sps = (step_now - start_step) / train_time
+            iteration_losses = dict(
+                step=step_now,
+                policy_loss=pg_loss.item(),
+                value_loss=v_loss.item(),
+                entropy=entropy_loss.item(),
+                approx_kl=approx_kl.item(),
+                clipfrac=float(np.mean(clipfracs)),
+                explained_variance=explained_var,
+            )
+            losses.append(iteration_losses)
+            for key, value in iteration_losses.items():
+                if key != "step":
+                    writer.add_scalar(f"losses/{key}", value, step_now)
+            writer.add_scalar("charts/SPS", sps, step_now)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], step_now)
+            if finished_stats:
+                for key in ("ret", "length", "success", "fail"):
+                    value = float(np.mean(np.concatenate([s[key] for s in finished_stats])))
+                    writer.add_scalar(f"train/{'episode_return' if key == 'ret' else key}", value, step_now)
+            bar.update(batch_size)
+            bar.set_postfix(sps=f"{sps:.0f}", stage=env_id)
+
+            # ---- curriculum budget, evaluation, checkpoints
+            last_stage = phase == len(stages) - 1
+            if not last_stage and step_now - progress["phase_start_step"] >= args.curriculum_steps:
+                switch = True
+            if step_now >= progress["next_eval_step"]:
+                progress["next_eval_step"] = step_now + args.eval_freq
+                video_dir = run_dir / "videos" / f"step_{step_now}" if args.capture_video else None
+                summary, _ = evaluator.run(agent, args.num_eval_episodes, video_dir)
+                evaluations.append(dict(step=step_now, env_id=env_id, summary=summary))
+                log_summary(writer, "eval", summary, step_now)
+                tqdm.write(f"step {step_now} {env_id}: eval success {summary['success_rate']:.2f}")
+                if not last_stage and summary["success_rate"] >= args.curriculum_threshold:
+                    switch = True
+                if switch:
+                    progress["phase"], progress["phase_start_step"] = phase + 1, step_now
+                if args.save_model:
+                    save_checkpoint(run_dir / f"ckpt_{step_now}.pt", agent, optimizer, progress, args)
+            elif switch:
+                progress["phase"], progress["phase_start_step"] = phase + 1, step_now
+        envs.close()
+        if not switch:
+            break
+        evaluator.close()
+        tqdm.write(f"step {progress['global_step']}: curriculum moves on to {stages[progress['phase']]}")
+
+    bar.close()
+    final, _ = evaluator.run(
+        agent, args.final_eval_episodes, run_dir / "videos" / "final" if args.capture_video else None
+    )
+    evaluator.close()
+    sps = (progress["global_step"] - start_step) / train_time if train_time > 0 else float("nan")
+    if args.save_model:
+        save_checkpoint(run_dir / "final.pt", agent, optimizer, progress, args)
+    log_summary(writer, "final", final, progress["global_step"])
+    writer.close()
+    report = dict(env_id=env_id, global_step=progress["global_step"], sps=sps, summary=final, args=asdict(args))
+    (run_dir / "final_eval.json").write_text(json.dumps(report, indent=2))
+    workers = f"{args.num_envs} CPU worker(s)" if args.sim_backend == "physx_cpu" else f"{args.num_envs} GPU envs"
+    print(f"final evaluation ({env_id}, {final['episodes']} episodes): {json.dumps(final, indent=2)}")
+    print(f"SPS: {sps:.1f} env steps/s of training (rollouts and updates, without evaluation), {workers}")
+    return RunResult(
+        run_dir=run_dir,
+        agent=agent,
+        optimizer=optimizer,
+        env_id=env_id,
+        phase=progress["phase"],
+        start_step=start_step,
+        global_step=progress["global_step"],
+        optimizer_steps=progress["optimizer_steps"],
+        sps=sps,
+        final=final,
+        evaluations=evaluations,
+        losses=losses,
+    )
+
+
+def main(argv: list[str] | None = None) -> RunResult:
+    return train(tyro.cli(Args, args=argv))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,242 @@
+"""The PPO baseline (baselines/ppo.py): its counting and advantages on hand-made data, and short CPU smoke runs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+PPO_PATH = Path(__file__).resolve().parents[1] / "baselines" / "ppo.py"
+
+
+def _load_ppo():
+    spec = importlib.util.spec_from_file_location("baselines_ppo", PPO_PATH)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+ppo = _load_ppo()
+LOW, HIGH = ppo.CURRICULUM
+# Tiny runs: 16-step episodes, 32-step rollouts, one evaluation episode per sector.
+TINY = dict(
+    num_envs=1,
+    num_steps=32,
+    num_minibatches=2,
+    update_epochs=2,
+    target_kl=None,  # every epoch runs: the number of optimizer steps is known
+    max_episode_steps=16,
+    num_eval_episodes=1,
+    final_eval_episodes=1,
+    eval_freq=32,
+    total_timesteps=64,
+)
+
+
+def tiny(tmp_path: Path, **overrides) -> ppo.Args:
+    return ppo.Args(**(TINY | dict(runs_dir=str(tmp_path)) | overrides))
+
+
+def updates(args: ppo.Args, steps: int) -> int:
+    """Optimizer steps of ``steps`` env steps of training."""
+    return steps // (args.num_envs * args.num_steps) * args.update_epochs * args.num_minibatches
+
+
+def adam_step(optimizer: torch.optim.Optimizer) -> int:
+    steps = {int(state["step"]) for state in optimizer.state.values()}
+    assert len(steps) == 1
+    return steps.pop()
+
+
+def assert_finite_losses(result) -> None:
+    assert result.losses
+    for row in result.losses:
+        for key in ("policy_loss", "value_loss", "entropy", "approx_kl"):
+            assert math.isfinite(row[key]), (key, row)
+
+
+def assert_round_trip(result) -> None:
+    """The saved policy loads back with the very weights and statistics the run ended with."""
+    loaded = ppo.load_agent(result.run_dir / "final.pt")
+    trained = result.agent.state_dict()
+    assert loaded.state_dict().keys() == trained.keys()
+    for key, value in loaded.state_dict().items():
+        assert torch.equal(value, trained[key]), key
+    assert float(loaded.state_norm.count) > 1  # the state statistics were updated and saved
+
+
+def assert_first_event_rates(summary: dict, episodes: int) -> None:
+    """Each episode has exactly one outcome, taken at its first terminal event."""
+    assert summary["episodes"] == episodes
+    total = summary["success_rate"] + summary["fail_rate"] + summary["timeout_rate"]
+    assert total == pytest.approx(1.0)
+    assert sum(summary["wound_sector"].values()) == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------------------------------------------ hand-made
+def record(success, fail, truncated=None, target=0, **extra):
+    n = len(success)
+    return dict(
+        success=np.array(success, bool),
+        fail=np.array(fail, bool),
+        truncated=np.zeros(n, bool) if truncated is None else np.array(truncated, bool),
+        reward=np.arange(1.0, n + 1),
+        sector=np.arange(n),
+        in_target_sector=np.zeros(n, bool),
+        target_sector=target,
+        **extra,
+    )
+
+
+def test_a_success_after_a_failure_counts_as_a_failure():
+    # Fails at step 2, "succeeds" at step 4 (a batched env runs on past an episode's end): success_once would say 1.
+    out = ppo.episode_outcome(record([0, 0, 0, 0, 1, 1], [0, 0, 1, 0, 0, 0], technique_blade_angle=[0, 0, 1, 1, 1, 1]))
+    assert (out["success"], out["fail"], out["timeout"]) == (False, True, False)
+    assert out["length"] == 3 and out["ret"] == 1 + 2 + 3 and out["sector"] == 2
+    assert out["technique_blade_angle"] is True
+
+
+def test_a_success_as_the_first_event_counts_even_if_a_failure_follows():
+    out = ppo.episode_outcome(record([0, 1, 0, 0], [0, 0, 1, 1], technique_blade_angle=[0, 0, 1, 1]))
+    assert (out["success"], out["fail"], out["timeout"]) == (True, False, False)
+    assert out["length"] == 2 and out["ret"] == 3 and out["technique_blade_angle"] is False
+
+
+def test_the_time_limit_ends_an_episode_with_neither():
+    out = ppo.episode_outcome(record([0, 0, 0, 1], [0, 0, 0, 0], truncated=[0, 0, 1, 1]))
+    assert (out["success"], out["fail"], out["timeout"], out["length"]) == (False, False, True, 3)
+
+
+def test_summary_rates_come_from_the_first_events():
+    records = [
+        record([0, 0, 1], [0, 1, 0], target=0),  # failure, then a late success
+        record([1, 0, 0], [0, 0, 1], target=0),  # success, then a late failure
+        record([0, 0, 0], [0, 0, 0], truncated=[0, 0, 1], target=3),
+        record([0, 1, 1], [0, 0, 0], target=3),
+    ]
+    summary = ppo.summarize([ppo.episode_outcome(r) for r in records])
+    assert summary["success_rate"] == 0.5 and summary["fail_rate"] == 0.25 and summary["timeout_rate"] == 0.25
+    assert summary["success_rate_by_target"]["right_1"] == 0.5 and summary["success_rate_by_target"]["left_1"] == 0.5
+    assert math.isnan(summary["success_rate_by_target"]["right_2"])  # no episode aimed there
+    # Wounds' sectors at the events: steps 1, 0, 2, 1 (the hand-made sector of step t is t).
+    assert summary["wound_sector"]["right_2"] == 0.5 and summary["wound_sector"]["right_1"] == 0.25
+
+
+def test_gae_bootstraps_a_truncation_but_not_a_termination():
+    gamma, lam = 0.9, 0.5
+    rewards = torch.tensor([[1.0, 1.0], [0.0, 0.0]])
+    values = torch.tensor([[0.5, 0.5], [2.0, 2.0]])
+    # Env 0: step 0 goes on to step 1, whose episode is truncated (its final observation's value: 4). Env 1: step 0
+    # terminates (a final value of 0: no bootstrap), step 1 goes on past the rollout (the next observation's value: 3).
+    dones = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
+    final_values = torch.tensor([[0.0, 0.0], [4.0, 0.0]])
+    next_values = ppo.next_state_values(values, torch.tensor([7.0, 3.0]), dones, final_values)
+    assert next_values.tolist() == [[2.0, 0.0], [4.0, 3.0]]
+    adv = ppo.compute_gae(rewards, values, next_values, dones, gamma, lam)
+    d1 = 0.0 + gamma * 4.0 - 2.0
+    assert adv[1, 0] == pytest.approx(d1)
+    assert adv[0, 0] == pytest.approx(1.0 + gamma * 2.0 - 0.5 + gamma * lam * d1)
+    assert adv[0, 1] == pytest.approx(1.0 - 0.5)  # no bootstrap, and the next episode's advantage is cut off
+    assert adv[1, 1] == pytest.approx(0.0 + gamma * 3.0 - 2.0)
+
+
+# ------------------------------------------------------------------------------------------------------ smoke runs
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    return tmp_path_factory.mktemp("ppo_runs")
+
+
+@pytest.fixture(scope="module")
+def state_run(runs):
+    """State observations on 2 CPU worker processes, 2 x 64 steps per rollout, with evaluations and checkpoints."""
+    args = tiny(runs, num_envs=2, num_steps=64, eval_freq=128, total_timesteps=256)
+    return args, ppo.train(args)
+
+
+def test_state_run_on_two_workers(state_run):
+    args, result = state_run
+    assert result.global_step == 256 and result.env_id == LOW
+    assert result.optimizer_steps == updates(args, 256) == adam_step(result.optimizer)
+    assert_finite_losses(result)
+    assert_round_trip(result)
+    assert [e["step"] for e in result.evaluations] == [128, 256]
+    assert_first_event_rates(result.final, 6)
+    report = json.loads((result.run_dir / "final_eval.json").read_text())
+    assert report["summary"] == result.final and report["global_step"] == 256 and report["sps"] > 0
+    assert {p.name for p in result.run_dir.glob("ckpt_*.pt")} == {"ckpt_128.pt", "ckpt_256.pt"}
+    assert list(result.run_dir.glob("events.out.tfevents.*"))
+
+
+def test_pixels_at_tiny_sensors(runs):
+    argv = ["--obs-mode", "rgb", "--sensor-size", "16", "--runs-dir", str(runs / "rgb"), "--target-kl", "None"]
+    argv += ["--capture-video"]
+    for key, value in (TINY | dict(num_steps=16, total_timesteps=32, eval_freq=32, max_episode_steps=8)).items():
+        if key not in ("target_kl",):
+            argv += [f"--{key.replace('_', '-')}", str(value)]
+    result = ppo.main(argv)
+    assert result.agent.encoder is not None and result.agent.config["image_shape"] == (9, 16, 16)
+    assert result.agent.config["state_dim"] == 8  # tcp pose (7) and edge distance (1)
+    assert_finite_losses(result)
+    assert_round_trip(result)
+    assert_first_event_rates(result.final, 6)
+    videos = result.run_dir / "videos"
+    assert {p.name for p in (videos / "final").glob("*.mp4")} == {f"{name}.mp4" for name in ppo.SECTOR_NAMES}
+    assert (videos / "step_32" / "right_1.mp4").stat().st_size > 0
+
+
+def test_fine_tuning_starts_from_the_checkpoints_policy(state_run, runs):
+    _, source = state_run
+    ckpt = ppo.load_checkpoint(source.run_dir / "final.pt")
+    # With a zero learning rate the weights cannot move: they end where the checkpoint put them.
+    args = tiny(runs / "finetune", checkpoint=str(source.run_dir / "final.pt"), learning_rate=0.0)
+    result = ppo.train(args)
+    assert result.start_step == 0 and result.optimizer_steps == updates(args, 64) == adam_step(result.optimizer)
+    params = dict(result.agent.named_parameters())
+    for key, value in ckpt["agent"].items():
+        if key in params:
+            assert torch.equal(params[key].detach(), value), key
+    # The state statistics came along too, and went on from there.
+    assert float(result.agent.state_norm.count) == pytest.approx(float(ckpt["agent"]["state_norm.count"]) + 64)
+    assert_finite_losses(result)
+
+
+@pytest.fixture(scope="module")
+def curriculum_run(runs):
+    """Threshold 0: the first evaluation (at 32 steps) moves the curriculum on; 64 more steps in high poly."""
+    args = tiny(runs, curriculum=True, curriculum_threshold=0.0, total_timesteps=96)
+    return args, ppo.train(args)
+
+
+def test_the_curriculum_switches_after_the_first_evaluation(curriculum_run):
+    args, result = curriculum_run
+    assert [(e["step"], e["env_id"]) for e in result.evaluations] == [(32, LOW), (64, HIGH), (96, HIGH)]
+    assert result.phase == 1 and result.env_id == HIGH
+    # One optimizer throughout: its step count runs on across the switch.
+    assert result.optimizer_steps == updates(args, 96) == adam_step(result.optimizer)
+    assert ppo.load_checkpoint(result.run_dir / "ckpt_32.pt")["progress"]["phase"] == 1
+    assert json.loads((result.run_dir / "final_eval.json").read_text())["env_id"] == HIGH
+    assert_finite_losses(result)
+    assert_round_trip(result)
+    assert_first_event_rates(result.final, 6)
+
+
+def test_resume_continues_the_run(curriculum_run):
+    args, first = curriculum_run
+    saved = ppo.load_checkpoint(first.run_dir / "final.pt")
+    resumed_args = tiny(
+        Path(args.runs_dir), curriculum=True, resume=str(first.run_dir / "final.pt"), total_timesteps=128
+    )
+    result = ppo.train(resumed_args)
+    assert result.run_dir == first.run_dir  # the same run folder
+    assert result.start_step == saved["progress"]["global_step"] == 96 and result.global_step == 128
+    assert result.phase == 1 and result.env_id == HIGH and [e["env_id"] for e in result.evaluations] == [HIGH]
+    assert result.optimizer_steps == updates(args, 128) == adam_step(result.optimizer)
+    assert_finite_losses(result)
+    assert_round_trip(result)
