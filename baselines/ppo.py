@@ -93,6 +93,8 @@ class Args:
 
     total_timesteps: int = 1_000_000
     """env steps of the whole run (all curriculum stages together)"""
+    max_train_minutes: float | None = None
+    """also stop training after this much wall time (evaluations included), then run the final evaluation"""
     learning_rate: float = 3e-4
     """Adam's learning rate"""
     num_steps: int = 1024
@@ -586,6 +588,8 @@ def train(args: Args) -> RunResult:
     stages = CURRICULUM if args.curriculum else (args.env_id,)
     if args.resume and args.checkpoint:
         raise ValueError("give --resume (go on with a run) or --checkpoint (a new run from a policy), not both")
+    if args.max_train_minutes is not None and not args.max_train_minutes > 0:
+        raise ValueError(f"--max-train-minutes {args.max_train_minutes} must be positive (or left out: no limit)")
     if args.num_envs * args.num_steps % args.num_minibatches:
         raise ValueError(f"--num-minibatches {args.num_minibatches} must divide num_envs * num_steps")
     resumed = load_checkpoint(args.resume, device) if args.resume else None
@@ -619,6 +623,8 @@ def train(args: Args) -> RunResult:
     agent = optimizer = None
     evaluations, losses = [], []
     train_time = 0.0
+    started = time.perf_counter()
+    deadline = started + 60 * args.max_train_minutes if args.max_train_minutes is not None else math.inf
     bar = tqdm(total=args.total_timesteps, initial=start_step, unit="step", dynamic_ncols=True)
 
     while True:
@@ -650,7 +656,7 @@ def train(args: Args) -> RunResult:
         switch = False
         writer.add_scalar("curriculum/phase", phase, progress["global_step"])
 
-        while progress["global_step"] < args.total_timesteps and not switch:
+        while progress["global_step"] < args.total_timesteps and not switch and time.perf_counter() < deadline:
             tick = time.perf_counter()
             finished_stats = []
             final_values = torch.zeros((args.num_steps, args.num_envs), device=device)
@@ -766,7 +772,9 @@ def train(args: Args) -> RunResult:
                 progress["next_eval_step"] = step_now + args.eval_freq
                 video_dir = run_dir / "videos" / f"step_{step_now}" if args.capture_video else None
                 summary, _ = evaluator.run(agent, args.num_eval_episodes, video_dir)
-                evaluations.append(dict(step=step_now, env_id=env_id, summary=summary))
+                evaluations.append(
+                    dict(step=step_now, env_id=env_id, elapsed_s=time.perf_counter() - started, summary=summary)
+                )
                 log_summary(writer, "eval", summary, step_now)
                 tqdm.write(f"step {step_now} {env_id}: eval success {summary['success_rate']:.2f}")
                 if not last_stage and summary["success_rate"] >= args.curriculum_threshold:
@@ -793,7 +801,15 @@ def train(args: Args) -> RunResult:
         save_checkpoint(run_dir / "final.pt", agent, optimizer, progress, args)
     log_summary(writer, "final", final, progress["global_step"])
     writer.close()
-    report = dict(env_id=env_id, global_step=progress["global_step"], sps=sps, summary=final, args=asdict(args))
+    report = dict(
+        env_id=env_id,
+        global_step=progress["global_step"],
+        elapsed_s=time.perf_counter() - started,
+        sps=sps,
+        summary=final,
+        evaluations=evaluations,
+        args=asdict(args),
+    )
     (run_dir / "final_eval.json").write_text(json.dumps(report, indent=2))
     workers = f"{args.num_envs} CPU worker(s)" if args.sim_backend == "physx_cpu" else f"{args.num_envs} GPU envs"
     print(f"final evaluation ({env_id}, {final['episodes']} episodes): {json.dumps(final, indent=2)}")
