@@ -18,15 +18,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+from mani_skill.trajectory.dataset import load_h5_data
 from torch.utils.data import Dataset
 
 from mani_skill_cataract.demos.files import DemoSetError, open_set, set_paths
-
-
-def _read_tree(node) -> np.ndarray | dict:
-    if isinstance(node, h5py.Dataset):
-        return node[()]
-    return {k: _read_tree(node[k]) for k in node.keys()}
 
 
 def _map(tree, fn):
@@ -78,7 +73,7 @@ class DemoTransitions(Dataset):
                 group = f[f"traj_{ep['episode_id']}"]
                 if "obs" not in group:
                     raise DemoSetError(f"{h5_path}: traj_{ep['episode_id']} has no observations")
-                o = _read_tree(group["obs"])
+                o = group["obs"][()] if isinstance(group["obs"], h5py.Dataset) else load_h5_data(group["obs"])
                 obs.append(_map(o, lambda x: x[:-1]))
                 next_obs.append(_map(o, lambda x: x[1:]))
                 actions.append(group["actions"][()])

@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 import h5py
-import numpy as np
+from mani_skill.utils.io_utils import CustomJsonEncoder
 
 ENV_ID = "CataractIncision-v1"
 # The id the files carry: gym.make imports the plugin from it, so ManiSkill's own tools (replay_trajectory,
@@ -106,17 +106,9 @@ def atomic_path(final: str | Path):
 
 
 def write_json(path: str | Path, data: dict) -> None:
-    """``data`` as indented JSON at ``path``, atomically (NumPy scalars and arrays as numbers and lists)."""
-
-    def plain(x):
-        if isinstance(x, np.generic):
-            return x.item()
-        if isinstance(x, np.ndarray):
-            return x.tolist()
-        raise TypeError(f"{type(x).__name__} is not JSON serialisable")
-
+    """``data`` as indented JSON at ``path``, atomically (NumPy values as ManiSkill's own writer turns them)."""
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=plain))
+        tmp.write_text(json.dumps(data, indent=2, cls=CustomJsonEncoder))
 
 
 def copy_compressed(src: str | Path, dst: str | Path) -> None:

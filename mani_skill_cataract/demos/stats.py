@@ -59,8 +59,6 @@ def _cell(key: str, value) -> str:
         return " ".join(f"{k}:{v}" for k, v in value.items())
     if key == "flags":
         return " ".join(f"{k}:{v}" for k, v in value.items()) or "-"
-    if key == "success":
-        return f"{value:.2f}"
     if isinstance(value, float):
         return f"{value:.2f}"
     return str(value)

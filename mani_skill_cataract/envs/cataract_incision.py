@@ -143,12 +143,14 @@ class CataractIncisionEnv(CataractSceneEnv):
         self.eye_scene.build_wound(self.tissue, drawn=self._makes_images and self._render_device is not None)
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        target = options.get("target_sector")  # reset(options=dict(target_sector=...)): this episode's
+        target = None if target is None else check_sector(target)  # checked before anything is reset
         draws = self._episode_draws(env_idx)
         self._place_tool(env_idx, draws)
         self.tissue.reset(env_idx)
         self.incision.reset(env_idx, draws[:, 6])
-        if options.get("target_sector") is not None:  # reset(options=dict(target_sector=...)): this episode's
-            self.incision.target[env_idx] = check_sector(options["target_sector"])
+        if target is not None:
+            self.incision.target[env_idx] = target
         self.eye_scene.initialize(env_idx)
 
     def _get_obs_extra(self, info: dict):
