@@ -2,10 +2,13 @@
 
 One file in the style of CleanRL's ``ppo_continuous_action.py`` and ManiSkill's ``examples/baselines/ppo``: state or
 pixel observations, the same script on a CPU (worker processes) and on a GPU (ManiSkill's batched simulation), the
-low-poly -> high-poly curriculum, evaluation per target sector, checkpoints, fine-tuning and resuming.
+low-poly -> high-poly curriculum, a behaviour-cloning warm start, evaluation per target sector, checkpoints,
+fine-tuning and resuming; ``train(args, reward_model)`` learns from a learned reward instead (``gail.py``).
 
     python baselines/ppo.py                                  # state, CataractIncisionLowPoly-v1, 2 CPU workers
+    python baselines/ppo.py --reward-mode normalized_dense   # the reference paper's reward (default: technique)
     python baselines/ppo.py --curriculum                     # low poly until it succeeds, then high poly
+    python baselines/ppo.py --env-id CataractIncisionHighPoly-v1 --bc-demos runs/bc/<set>.h5   # cloned first
     python baselines/ppo.py --obs-mode rgb --num-envs 2      # three 128x128 cameras + tcp pose + edge distance
     python baselines/ppo.py --sim-backend physx_cuda --num-envs 512 --num-steps 100 --num-minibatches 32
     python baselines/ppo.py --resume runs/<run>/ckpt_<step>.pt
@@ -25,7 +28,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import gymnasium as gym
 import imageio
@@ -40,6 +43,10 @@ from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from mani_skill_cataract.agents.keratome import CONTROL_MODES
+from mani_skill_cataract.demos.dataset import DemoTransitions
+from mani_skill_cataract.demos.files import DemoSetError, atomic_path, write_json
+from mani_skill_cataract.demos.record import SUMMARY_KEYS
 from mani_skill_cataract.incision import SECTOR_NAMES
 
 PLUGIN = "mani_skill_cataract"
@@ -47,7 +54,8 @@ CURRICULUM = ("CataractIncisionLowPoly-v1", "CataractIncisionHighPoly-v1")
 CAMERAS = ("top", "side", "corner")
 VIDEO_CAMERA = "top"
 VIDEO_FPS = 20  # the task's control frequency: videos play in real time
-RECORDED = ("success", "fail", "sector", "in_target_sector")  # info read per evaluation step, with technique_*
+# info read per evaluation step (with technique_*): enough for each episode's incision summary, as the demos have it
+RECORDED = ("success", "fail", "in_target_sector", "incision_opened", "blade_angle_deg") + SUMMARY_KEYS
 
 
 @dataclass
@@ -73,14 +81,19 @@ class Args:
     """evaluation success rate (first terminal event) of the low-poly stage that moves the curriculum on"""
     curriculum_steps: int = 500_000
     """most env steps spent on the low-poly stage before moving on regardless"""
+    control_mode: str | None = None
+    """control mode of --env-id (None: the env's own; the curriculum's stages fix pd_ee_delta_pose)"""
     obs_mode: Literal["state", "rgb"] = "state"
-    """state: ManiSkill's flat state vector; rgb: the top, side and corner cameras + tcp pose + edge distance"""
+    """state: ManiSkill's flat state vector; rgb: the top, side and corner cameras + tcp pose, blade axes, edge distance"""
     sensor_size: int = 128
     """width and height (pixels) of the cameras with --obs-mode rgb; smaller is faster (tests use 16)"""
     observe_target: bool = False
     """add the target sector's one-hot to the observation (the task does not need the target to succeed)"""
-    reward_mode: Literal["normalized_dense", "dense", "sparse"] = "normalized_dense"
-    """reward of the task; normalized_dense keeps every step's reward within [-1, 1]"""
+    reward_mode: Literal["normalized_technique_dense", "technique_dense", "normalized_dense", "dense", "sparse"] = (
+        "normalized_technique_dense"
+    )
+    """reward of the task: normalized_technique_dense, potential-based shaping along a textbook incision (learns
+    here); normalized_dense, the reference paper's reward (the env's default); each step within [-1, 1]"""
     max_episode_steps: int | None = None
     """episode time limit in steps (None: the task's 200 steps at 20 Hz, 10 s)"""
 
@@ -119,6 +132,8 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """gradient norm clip"""
+    init_log_std: float = 0.0
+    """initial log standard deviation of the Gaussian policy (learned from there)"""
     target_kl: float | None = 0.1
     """stop an update's epochs once the approximate KL divergence exceeds it (None: never)"""
 
@@ -128,6 +143,15 @@ class Args:
     """deterministic evaluation episodes per target sector (six sectors)"""
     final_eval_episodes: int = 10
     """deterministic episodes per target sector of the final evaluation"""
+    bc_demos: tuple[str, ...] = ()
+    """warm start: clone these demonstration sets (trajectory .h5 with state observations, pd_ee_delta_pose actions
+    and rewards in --reward-mode: python -m mani_skill_cataract.demos convert demos/<set>.h5 --control-mode
+    pd_ee_delta_pose --obs-mode state --reward-mode <mode>) before PPO: the policy's mean on their actions, the
+    critic on their discounted returns"""
+    bc_steps: int = 3000
+    """gradient steps (minibatches of 256) of the warm start"""
+    bc_log_std: float = -1.0
+    """log standard deviation of the policy after the warm start: PPO explores this close to the cloned actions"""
     checkpoint: str | None = None
     """fine-tune from the policy of this checkpoint (weights and observation statistics; a fresh optimizer)"""
     resume: str | None = None
@@ -142,7 +166,7 @@ def qualified(env_id: str) -> str:
 
 def state_extras(args: Args) -> tuple[str, ...]:
     # An explicit order: gymnasium's Dict space sorts its keys, ManiSkill's batched obs keep insertion order.
-    return ("tcp_pose", "edge_to_eye_distance_m") + (("target_sector",) if args.observe_target else ())
+    return ("tcp_pose", "blade_axes", "edge_to_eye_distance_m") + (("target_sector",) if args.observe_target else ())
 
 
 def policy_obs(obs: Any, args: Args, device: torch.device) -> dict[str, torch.Tensor]:
@@ -167,6 +191,8 @@ def stack_obs(items: list) -> Any:
 
 def env_kwargs(args: Args, *, video: bool = False) -> dict:
     kwargs: dict[str, Any] = dict(obs_mode=args.obs_mode, reward_mode=args.reward_mode, sim_backend=args.sim_backend)
+    if args.control_mode is not None:
+        kwargs["control_mode"] = args.control_mode
     if args.max_episode_steps is not None:
         kwargs["max_episode_steps"] = args.max_episode_steps
     if args.observe_target:
@@ -339,7 +365,13 @@ class Agent(nn.Module):
     """Gaussian actor and critic, 3 x 256 Tanh MLPs on the standardised state (and, with pixels, on a shared CNN's
     features), a learned state-independent log-std."""
 
-    def __init__(self, state_dim: int, action_dim: int, image_shape: tuple[int, int, int] | None = None):
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        image_shape: tuple[int, int, int] | None = None,
+        init_log_std: float = 0.0,
+    ):
         super().__init__()
         self.config = dict(state_dim=state_dim, action_dim=action_dim, image_shape=image_shape)
         self.state_norm = RunningNorm(state_dim)
@@ -347,8 +379,7 @@ class Agent(nn.Module):
         features = state_dim + (ImageEncoder.out_dim if image_shape is not None else 0)
         self.critic = mlp(features, 1, out_std=1.0)
         self.actor_mean = mlp(features, action_dim, out_std=0.01 * math.sqrt(2))
-        # std 1 at the start (CleanRL): ManiSkill's -0.5 (std 0.6) explored too little here in a short trial
-        self.actor_logstd = nn.Parameter(torch.zeros(1, action_dim))
+        self.actor_logstd = nn.Parameter(torch.full((1, action_dim), float(init_log_std)))
 
     def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         x = self.state_norm(obs["state"])
@@ -370,9 +401,49 @@ class Agent(nn.Module):
         return action, dist.log_prob(action).sum(1), dist.entropy().sum(1), self.critic(x).squeeze(-1)
 
 
-def make_agent(obs: dict[str, torch.Tensor], action_dim: int) -> Agent:
+def make_agent(obs: dict[str, torch.Tensor], action_dim: int, init_log_std: float = 0.0) -> Agent:
     image_shape = tuple(obs["rgb"].shape[1:]) if "rgb" in obs else None
-    return Agent(obs["state"].shape[1], action_dim, image_shape)
+    return Agent(obs["state"].shape[1], action_dim, image_shape, init_log_std)
+
+
+# ------------------------------------------------------------------------------------------------------ warm start
+def behaviour_clone(agent: Agent, args: Args, env_id: str, device: torch.device) -> dict[str, float]:
+    """Warm-start ``agent`` on the demonstration sets ``args.bc_demos``: its state statistics from theirs, the
+    policy's mean regressed on their actions, the critic on their discounted returns (so that PPO's first advantages
+    are not the noise of an untrained critic), then the log-std set to ``args.bc_log_std``. Returns the last losses.
+    """
+    if args.obs_mode != "state":
+        raise ValueError(f"--bc-demos needs --obs-mode state (got {args.obs_mode!r}): the sets hold state observations")
+    sets = [DemoTransitions(path, "state", "pd_ee_delta_pose", device=device) for path in args.bc_demos]
+    for path, data in zip(args.bc_demos, sets):
+        if data.reward_mode != args.reward_mode:
+            raise DemoSetError(
+                f"{path}: its rewards are {data.reward_mode!r}, not --reward-mode {args.reward_mode}; convert the "
+                f"recorded set with python -m mani_skill_cataract.demos convert ... --reward-mode {args.reward_mode}"
+            )
+        if data.obs.shape[1] != agent.config["state_dim"]:
+            raise DemoSetError(
+                f"{path}: its states have {data.obs.shape[1]} numbers, {env_id}'s {agent.config['state_dim']}: "
+                "convert the recorded set again with this env's observations"
+            )
+    obs = torch.cat([d.obs for d in sets]).float()
+    actions = torch.cat([d.actions for d in sets]).float().clamp(-1.0, 1.0)
+    returns = torch.cat([d.returns(args.gamma) for d in sets])
+    agent.state_norm.update(obs)
+    optimizer = torch.optim.Adam(
+        list(agent.actor_mean.parameters()) + list(agent.critic.parameters()), lr=args.learning_rate
+    )
+    for _ in tqdm(range(args.bc_steps), desc="behaviour cloning", unit="step", leave=False):
+        mb = torch.randint(len(obs), (256,), device=device)
+        x = agent.features(dict(state=obs[mb]))
+        bc_loss = ((agent.actor_mean(x) - actions[mb]) ** 2).mean()
+        v_loss = 0.5 * ((agent.critic(x).squeeze(-1) - returns[mb]) ** 2).mean()
+        optimizer.zero_grad()
+        (bc_loss + v_loss).backward()
+        optimizer.step()
+    with torch.no_grad():
+        agent.actor_logstd.fill_(args.bc_log_std)
+    return dict(bc_loss=bc_loss.item(), value_loss=v_loss.item(), transitions=len(obs))
 
 
 # ------------------------------------------------------------------------------------------------------ advantages
@@ -415,26 +486,38 @@ def compute_gae(
 def episode_outcome(record: dict[str, Any]) -> dict[str, Any]:
     """One evaluation episode judged at its first terminal event (success, failure or the time limit).
 
-    ``record`` holds one env's per-step arrays: ``success``, ``fail``, ``truncated``, ``reward``, ``sector``,
-    ``in_target_sector`` and any ``technique_<flag>``, and its scalar ``target_sector``. The arrays may run on past
-    the episode's end (a batched env without autoreset keeps stepping); what comes after the first event does not
-    count, unlike ManiSkill's ``success_once``, which counts a success reached after a failure.
+    ``record`` holds one env's per-step arrays: ``success``, ``fail``, ``truncated``, ``reward``, ``incision_opened``,
+    ``blade_angle_deg``, ``in_target_sector``, the wound's measures (``SUMMARY_KEYS``) and each ``technique_<flag>``.
+    The arrays may run on past the episode's end (a batched env without autoreset keeps stepping); what comes after
+    the first event does not count, unlike ManiSkill's ``success_once``, which counts a success reached after a
+    failure. ``incision`` is the episode's summary in the demonstration sets' schema
+    (:func:`mani_skill_cataract.demos.record.episode_summary`), which :mod:`mani_skill_cataract.evaluate` reads.
     """
     success, fail, truncated = (np.asarray(record[k], dtype=bool) for k in ("success", "fail", "truncated"))
     events = np.flatnonzero(success | fail | truncated)
     end = int(events[0]) if len(events) else len(success) - 1
-    outcome = dict(
-        target_sector=int(record["target_sector"]),
+    opened = np.flatnonzero(np.asarray(record["incision_opened"][: end + 1], dtype=bool))
+    flags = {k: bool(v[end]) for k, v in record.items() if k.startswith("technique_")}
+    incision = {k: np.asarray(record[k][end]).item() for k in SUMMARY_KEYS}
+    incision.update(
+        blade_angle_deg=float(record["blade_angle_deg"][opened[0]]) if len(opened) else None,
+        flags=[k[len("technique_") :] for k, raised in flags.items() if raised],
+        success=bool(success[end]),
+        fail=bool(fail[end]),
+        steps=end + 1,
+    )
+    return dict(
+        target_sector=int(incision["target_sector"]),
         success=bool(success[end]),
         fail=bool(fail[end]),
         timeout=not (success[end] or fail[end]),
         length=end + 1,
         ret=float(np.sum(np.asarray(record["reward"])[: end + 1])),
-        sector=int(record["sector"][end]),
+        sector=int(incision["sector"]),
         in_target_sector=bool(record["in_target_sector"][end]),
+        incision=incision,
+        **flags,
     )
-    outcome.update({k: bool(v[end]) for k, v in record.items() if k.startswith("technique_")})
-    return outcome
 
 
 def summarize(outcomes: list[dict[str, Any]]) -> dict[str, Any]:
@@ -508,10 +591,7 @@ class Evaluator:
             kept |= {k: v for k, v in info.items() if k.startswith("technique_")}
             steps.append({k: torch.as_tensor(v).cpu().numpy().reshape(self.num_envs) for k, v in kept.items()})
             ended |= steps[-1]["success"] | steps[-1]["fail"] | steps[-1]["truncated"]
-        return [
-            dict({k: np.array([s[k][j] for s in steps]) for k in steps[0]}, target_sector=target)
-            for j in range(self.num_envs)
-        ]
+        return [{k: np.array([s[k][j] for s in steps]) for k in steps[0]} for j in range(self.num_envs)]
 
     def _frame(self, obs: Any) -> np.ndarray:
         if self.args.obs_mode == "rgb":
@@ -532,22 +612,46 @@ def log_summary(writer: SummaryWriter, prefix: str, summary: dict, step: int) ->
             writer.add_scalar(f"{prefix}/{key}", value, step)
 
 
+# ------------------------------------------------------------------------------------------------------ a learned reward
+class RewardModel(Protocol):
+    """A learned reward that replaces (or mixes into) the env's for learning, refitted on every rollout: GAIL's
+    discriminator (``baselines/gail.py``). The env's own reward still drives the logged episode returns."""
+
+    def rollout_rewards(
+        self, agent: Agent, obs: dict[str, torch.Tensor], actions: torch.Tensor, env_rewards: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The (T, N) rewards to learn from for a rollout's observations (T, N, ...), actions (T, N, A) and env
+        rewards (T, N), having trained on it; and scalars to log."""
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
 # ------------------------------------------------------------------------------------------------------ checkpoints
-def save_checkpoint(path: Path, agent: Agent, optimizer: torch.optim.Optimizer, progress: dict, args: Args) -> None:
+def save_checkpoint(
+    path: Path,
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    progress: dict,
+    args: Args,
+    reward_model: RewardModel | None = None,
+) -> None:
     rng = dict(torch=torch.get_rng_state())
     if torch.cuda.is_available():
         rng["cuda"] = torch.cuda.get_rng_state_all()
-    torch.save(
-        dict(
-            agent=agent.state_dict(),
-            agent_config=agent.config,
-            optimizer=optimizer.state_dict(),
-            progress=progress,
-            rng=rng,
-            args=asdict(args),
-        ),
-        path,
+    state = dict(
+        agent=agent.state_dict(),
+        agent_config=agent.config,
+        optimizer=optimizer.state_dict(),
+        progress=progress,
+        rng=rng,
+        args=asdict(args),
     )
+    if reward_model is not None:
+        state["reward_model"] = reward_model.state_dict()
+    with atomic_path(path) as tmp:  # an interrupted save leaves the previous checkpoint whole
+        torch.save(state, tmp)
 
 
 def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> dict:
@@ -581,17 +685,53 @@ class RunResult:
     final: dict
     evaluations: list[dict] = field(default_factory=list)
     losses: list[dict] = field(default_factory=list)
+    training: list[dict] = field(default_factory=list)  # per rollout: the sampled policy's finished episodes
 
 
-def train(args: Args) -> RunResult:
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    stages = CURRICULUM if args.curriculum else (args.env_id,)
+def check_args(args: Args) -> None:
+    """Refuse what cannot run, before any env or file is made, each error naming the value and what is accepted."""
     if args.resume and args.checkpoint:
         raise ValueError("give --resume (go on with a run) or --checkpoint (a new run from a policy), not both")
+    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_freq"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} is not accepted: give at least 1")
     if args.max_train_minutes is not None and not args.max_train_minutes > 0:
         raise ValueError(f"--max-train-minutes {args.max_train_minutes} must be positive (or left out: no limit)")
     if args.num_envs * args.num_steps % args.num_minibatches:
         raise ValueError(f"--num-minibatches {args.num_minibatches} must divide num_envs * num_steps")
+    known = sorted(k.split(":")[-1] for k in gym.registry if k.startswith("Cataract") and "Incision" in k)
+    if not args.curriculum and args.env_id.split(":")[-1] not in known:
+        raise ValueError(f"--env-id {args.env_id!r} is not a task of this package; accepted: {', '.join(known)}")
+    if args.control_mode is not None and args.control_mode not in CONTROL_MODES:
+        raise ValueError(
+            f"--control-mode {args.control_mode!r} is not accepted; give one of {', '.join(CONTROL_MODES)}"
+        )
+    if args.curriculum and args.control_mode is not None:
+        raise ValueError("--control-mode is not accepted with --curriculum: its stages fix pd_ee_delta_pose")
+
+
+def check_policy_fits(config: dict, agent: Agent, path: str) -> None:
+    """A checkpoint's policy must take this run's observations and give its actions: never a silent fresh start."""
+    if dict(config, image_shape=_shape(config["image_shape"])) != dict(
+        agent.config, image_shape=_shape(agent.config["image_shape"])
+    ):
+        raise ValueError(
+            f"{path}: its policy takes state {config['state_dim']} / images {config['image_shape']} and gives "
+            f"{config['action_dim']} actions, this run's env has state {agent.config['state_dim']} / images "
+            f"{agent.config['image_shape']} and {agent.config['action_dim']} actions (another env, obs mode, "
+            "control mode or sensor size)"
+        )
+
+
+def _shape(shape) -> tuple | None:
+    return tuple(shape) if shape is not None else None
+
+
+def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
+    """Train a PPO agent as ``args`` say; with ``reward_model``, on its rewards (GAIL) instead of the env's."""
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    stages = CURRICULUM if args.curriculum else (args.env_id,)
+    check_args(args)
     resumed = load_checkpoint(args.resume, device) if args.resume else None
     if resumed is not None:
         progress = dict(resumed["progress"])
@@ -621,7 +761,7 @@ def train(args: Args) -> RunResult:
     minibatch_size = batch_size // args.num_minibatches
     start_step = progress["global_step"]
     agent = optimizer = None
-    evaluations, losses = [], []
+    evaluations, losses, training = [], [], []
     train_time = 0.0
     started = time.perf_counter()
     deadline = started + 60 * args.max_train_minutes if args.max_train_minutes is not None else math.inf
@@ -634,16 +774,26 @@ def train(args: Args) -> RunResult:
         evaluator = Evaluator(args, env_id, device)
         next_obs = envs.reset(seed=args.seed + progress["global_step"])
         if agent is None:
-            agent = make_agent(next_obs, envs.action_dim).to(device)
+            agent = make_agent(next_obs, envs.action_dim, args.init_log_std).to(device)
             optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
             if resumed is not None:
+                check_policy_fits(resumed["agent_config"], agent, args.resume)
                 agent.load_state_dict(resumed["agent"])
                 optimizer.load_state_dict(resumed["optimizer"])
+                if reward_model is not None and "reward_model" in resumed:
+                    reward_model.load_state_dict(resumed["reward_model"])
                 torch.set_rng_state(resumed["rng"]["torch"].cpu())
                 if "cuda" in resumed["rng"] and torch.cuda.is_available():
                     torch.cuda.set_rng_state_all([s.cpu() for s in resumed["rng"]["cuda"]])
             elif args.checkpoint:
-                agent.load_state_dict(load_checkpoint(args.checkpoint, device)["agent"])
+                ckpt = load_checkpoint(args.checkpoint, device)
+                check_policy_fits(ckpt["agent_config"], agent, args.checkpoint)
+                agent.load_state_dict(ckpt["agent"])
+            if resumed is None and args.bc_demos:
+                bc = behaviour_clone(agent, args, env_id, device)
+                tqdm.write(f"behaviour cloning on {bc['transitions']} transitions: action MSE {bc['bc_loss']:.4f}")
+                for key, value in bc.items():
+                    writer.add_scalar(f"bc/{key}", value, 0)
             buffers = {
                 k: torch.zeros((args.num_steps,) + v.shape, dtype=v.dtype, device=device) for k, v in next_obs.items()
             }
@@ -689,10 +839,15 @@ def train(args: Args) -> RunResult:
                     episode_length[finished.mask] = 0
             progress["global_step"] += batch_size
 
-            # ---- advantages
+            # ---- advantages (on the learned reward, with one)
+            learn_rewards = rewards
+            if reward_model is not None:
+                learn_rewards, model_logs = reward_model.rollout_rewards(agent, buffers, actions, rewards)
+                for key, value in model_logs.items():
+                    writer.add_scalar(f"reward_model/{key}", value, progress["global_step"])
             with torch.no_grad():
                 next_values = next_state_values(values, agent.get_value(next_obs), dones, final_values)
-                advantages = compute_gae(rewards, values, next_values, dones, args.gamma, args.gae_lambda)
+                advantages = compute_gae(learn_rewards, values, next_values, dones, args.gamma, args.gae_lambda)
                 returns = advantages + values
 
             # ---- update
@@ -758,9 +913,22 @@ def train(args: Args) -> RunResult:
             writer.add_scalar("charts/SPS", sps, step_now)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], step_now)
             if finished_stats:
-                for key in ("ret", "length", "success", "fail"):
-                    value = float(np.mean(np.concatenate([s[key] for s in finished_stats])))
-                    writer.add_scalar(f"train/{'episode_return' if key == 'ret' else key}", value, step_now)
+                ended = {
+                    k: np.concatenate([s[k] for s in finished_stats]) for k in ("ret", "length", "success", "fail")
+                }
+                for key, value in ended.items():
+                    writer.add_scalar(f"train/{'episode_return' if key == 'ret' else key}", value.mean(), step_now)
+                # The sampled policy's episodes: what it does while it explores (the evaluations take its mean).
+                training.append(
+                    dict(
+                        step=step_now,
+                        env_id=env_id,
+                        elapsed_s=time.perf_counter() - started,
+                        episodes=len(ended["success"]),
+                        success_rate=float(ended["success"].mean()),
+                        fail_rate=float(ended["fail"].mean()),
+                    )
+                )
             bar.update(batch_size)
             bar.set_postfix(sps=f"{sps:.0f}", stage=env_id)
 
@@ -782,7 +950,7 @@ def train(args: Args) -> RunResult:
                 if switch:
                     progress["phase"], progress["phase_start_step"] = phase + 1, step_now
                 if args.save_model:
-                    save_checkpoint(run_dir / f"ckpt_{step_now}.pt", agent, optimizer, progress, args)
+                    save_checkpoint(run_dir / f"ckpt_{step_now}.pt", agent, optimizer, progress, args, reward_model)
             elif switch:
                 progress["phase"], progress["phase_start_step"] = phase + 1, step_now
         envs.close()
@@ -792,13 +960,13 @@ def train(args: Args) -> RunResult:
         tqdm.write(f"step {progress['global_step']}: curriculum moves on to {stages[progress['phase']]}")
 
     bar.close()
-    final, _ = evaluator.run(
+    final, final_outcomes = evaluator.run(
         agent, args.final_eval_episodes, run_dir / "videos" / "final" if args.capture_video else None
     )
     evaluator.close()
     sps = (progress["global_step"] - start_step) / train_time if train_time > 0 else float("nan")
     if args.save_model:
-        save_checkpoint(run_dir / "final.pt", agent, optimizer, progress, args)
+        save_checkpoint(run_dir / "final.pt", agent, optimizer, progress, args, reward_model)
     log_summary(writer, "final", final, progress["global_step"])
     writer.close()
     report = dict(
@@ -807,10 +975,12 @@ def train(args: Args) -> RunResult:
         elapsed_s=time.perf_counter() - started,
         sps=sps,
         summary=final,
+        episodes=[o["incision"] for o in final_outcomes],  # mani_skill_cataract.evaluate reads these
         evaluations=evaluations,
+        training=training,
         args=asdict(args),
     )
-    (run_dir / "final_eval.json").write_text(json.dumps(report, indent=2))
+    write_json(run_dir / "final_eval.json", report)
     workers = f"{args.num_envs} CPU worker(s)" if args.sim_backend == "physx_cpu" else f"{args.num_envs} GPU envs"
     print(f"final evaluation ({env_id}, {final['episodes']} episodes): {json.dumps(final, indent=2)}")
     print(f"SPS: {sps:.1f} env steps/s of training (rollouts and updates, without evaluation), {workers}")
@@ -827,6 +997,7 @@ def train(args: Args) -> RunResult:
         final=final,
         evaluations=evaluations,
         losses=losses,
+        training=training,
     )
 
 

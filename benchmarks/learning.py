@@ -7,9 +7,16 @@ Each run is ``baselines/ppo.py`` (its ``train``, in this process) with its defau
 wall time (evaluations included), evaluating every ``--eval-freq`` env steps: deterministic episodes per target
 sector, success counted at the first terminal event. Settings:
 
-- ``low_poly``: ``CataractIncisionLowPoly-v1`` from scratch;
-- ``high_poly``: ``CataractIncisionHighPoly-v1`` from scratch;
-- ``curriculum``: low poly until its evaluation success reaches 0.8, then high poly (``--curriculum``).
+- ``low_poly``, ``high_poly``: ``CataractIncisionLowPoly-v1`` / ``CataractIncisionHighPoly-v1`` from scratch on the
+  paper's reward (``normalized_dense``);
+- ``low_poly_technique``, ``high_poly_technique``: the same on ``normalized_technique_dense`` (potential-based
+  shaping along a textbook incision);
+- ``high_poly_bc``: high poly, technique reward, warm-started by behaviour cloning on the bundled
+  ``temporal_right_handed-high_poly`` demonstrations (converted once per ``--out`` by ``demos convert``, a step
+  not counted in the run's time);
+- ``curriculum``: low poly until its evaluation success reaches 0.8 or for 100k env steps, then high poly
+  (``--curriculum``), technique
+  reward.
 
 ``--obs-modes rgb`` runs the pixel variant (at ``--sensor-size``). Writes ``learning.csv`` (one row per evaluation:
 setting, obs mode, seed, env id, env steps, wall seconds, success, fail and timeout rates) and ``learning.png``
@@ -22,9 +29,11 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
+import time
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -32,12 +41,47 @@ import matplotlib.pyplot as plt  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "baselines"))
 import ppo  # noqa: E402
 
+from mani_skill_cataract.demos.convert import convert_set  # noqa: E402
+from mani_skill_cataract.demos.files import atomic_path  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER, TECHNIQUE = "normalized_dense", "normalized_technique_dense"
 SETTINGS = {
-    "low_poly": dict(env_id="CataractIncisionLowPoly-v1"),
-    "high_poly": dict(env_id="CataractIncisionHighPoly-v1"),
-    "curriculum": dict(curriculum=True),
+    "low_poly": dict(env_id="CataractIncisionLowPoly-v1", reward_mode=PAPER),
+    "low_poly_technique": dict(env_id="CataractIncisionLowPoly-v1", reward_mode=TECHNIQUE),
+    "high_poly": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=PAPER),
+    "high_poly_technique": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE),
+    "high_poly_bc": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE, bc=True),
+    "curriculum": dict(curriculum=True, curriculum_steps=100_000, reward_mode=TECHNIQUE),
 }
-FIELDS = ("setting", "obs_mode", "seed", "env_id", "step", "elapsed_s", "success_rate", "fail_rate", "timeout_rate")
+BC_SET = "temporal_right_handed-high_poly"  # the bundled set cloned by high_poly_bc
+
+
+def bc_demos(out: Path) -> str:
+    """The bundled BC_SET converted into state observations, pd_ee_delta_pose actions and the technique reward
+    (what ppo.py's --bc-demos takes), once per --out folder."""
+    converted = out / "demos" / f"{BC_SET}.state.pd_ee_delta_pose.physx_cpu.h5"
+    if not converted.exists():
+        started = time.perf_counter()
+        convert_set(REPO / "demos" / f"{BC_SET}.h5", "pd_ee_delta_pose", out / "demos", "state", TECHNIQUE)
+        print(f"converted {BC_SET} for cloning in {time.perf_counter() - started:.0f} s (not in the runs' times)")
+    return str(converted)
+
+
+# kind "eval": the policy's mean action on fixed seeds (first terminal event); "train": the episodes the sampled
+# policy finished in one rollout while it trained.
+FIELDS = (
+    "setting",
+    "obs_mode",
+    "seed",
+    "kind",
+    "env_id",
+    "step",
+    "elapsed_s",
+    "success_rate",
+    "fail_rate",
+    "timeout_rate",
+)
 
 
 def run(setting: str, obs_mode: str, seed: int, a: argparse.Namespace) -> list[dict]:
@@ -49,17 +93,21 @@ def run(setting: str, obs_mode: str, seed: int, a: argparse.Namespace) -> list[d
         sensor_size=a.sensor_size,
         num_envs=a.workers,
         total_timesteps=10**9,  # the wall-time budget ends the run
-        max_train_minutes=a.minutes,
+        max_train_minutes=a.setting_minutes.get(setting, a.minutes),
         eval_freq=a.eval_freq,
         num_eval_episodes=a.eval_episodes,
         final_eval_episodes=a.final_episodes,
         save_model=False,
-        **SETTINGS[setting],
+        **{k: v for k, v in SETTINGS[setting].items() if k != "bc"},
     )
+    if SETTINGS[setting].get("bc"):
+        args.bc_demos = (bc_demos(a.out),)
     result = ppo.train(args)
-    rows = [dict(setting=setting, obs_mode=obs_mode, seed=seed, **_row(e)) for e in result.evaluations]
+    key = dict(setting=setting, obs_mode=obs_mode, seed=seed)
+    rows = [dict(key, kind="eval", **_row(e)) for e in result.evaluations]
     final = dict(step=result.global_step, env_id=result.env_id, elapsed_s=None, summary=result.final)
-    rows.append(dict(setting=setting, obs_mode=obs_mode, seed=seed, **_row(final), final=True))
+    rows.append(dict(key, kind="eval", **_row(final), final=True))
+    rows += [dict(key, kind="train", **{k: t[k] for k in FIELDS if k in t}) for t in result.training]
     return rows
 
 
@@ -75,23 +123,37 @@ def _row(evaluation: dict) -> dict:
     )
 
 
+def first_hit(rows: list[dict], target: float) -> str:
+    hit = next((r for r in rows if r["success_rate"] >= target), None)
+    return (
+        f"{hit['elapsed_s'] / 60:.1f} min, {hit['step'] / 1000:.0f}k steps ({hit['env_id']})" if hit else "not reached"
+    )
+
+
 def plot(rows: list[dict], path: Path) -> None:
     fig, (by_step, by_time) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     runs = sorted({(r["setting"], r["obs_mode"], r["seed"]) for r in rows})
-    for key in runs:
-        mine = [r for r in rows if (r["setting"], r["obs_mode"], r["seed"]) == key and not r.get("final")]
-        label = f"{key[0]} {key[1]} seed {key[2]}"
-        by_step.plot([r["step"] for r in mine], [r["success_rate"] for r in mine], marker=".", label=label)
-        by_time.plot([r["elapsed_s"] / 60 for r in mine], [r["success_rate"] for r in mine], marker=".", label=label)
+    for i, key in enumerate(runs):
+        colour = f"C{i % 10}"
+        for kind, style in (("eval", "-"), ("train", ":")):
+            mine = [r for r in rows if (r["setting"], r["obs_mode"], r["seed"]) == key and r["kind"] == kind]
+            mine = [r for r in mine if not r.get("final")]
+            label = f"{key[0]} {key[1]} seed {key[2]}" + (" (sampled, training)" if kind == "train" else "")
+            steps, times = [r["step"] for r in mine], [r["elapsed_s"] / 60 for r in mine]
+            success = [r["success_rate"] for r in mine]
+            by_step.plot(steps, success, style, color=colour, marker="." if kind == "eval" else None, label=label)
+            by_time.plot(times, success, style, color=colour, marker="." if kind == "eval" else None, label=label)
     by_step.set_xlabel("env steps")
     by_time.set_xlabel("wall time (min)")
-    by_step.set_ylabel("evaluation success (first terminal event)")
-    by_time.legend(fontsize=7)
+    by_step.set_ylabel("success rate")
+    by_step.set_title("solid: evaluation, mean action; dotted: training, sampled actions", fontsize=8)
+    by_time.legend(fontsize=6)
     for ax in (by_step, by_time):
         ax.grid(alpha=0.3)
         ax.set_ylim(-0.02, 1.02)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
 
 
 def main() -> None:
@@ -100,6 +162,9 @@ def main() -> None:
     parser.add_argument("--obs-modes", nargs="+", default=["state"], choices=["state", "rgb"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[1])
     parser.add_argument("--minutes", type=float, default=5.0, help="wall-time budget of each run")
+    parser.add_argument(
+        "--setting-minutes", nargs="*", default=[], metavar="SETTING=MIN", help="budgets of some settings' runs"
+    )
     parser.add_argument("--eval-freq", type=int, default=8192, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=2, help="evaluation episodes per target sector")
     parser.add_argument("--final-episodes", type=int, default=5, help="final evaluation episodes per sector")
@@ -107,30 +172,77 @@ def main() -> None:
     parser.add_argument("--sensor-size", type=int, default=64, help="camera size of the pixel runs")
     parser.add_argument("--target", type=float, default=0.95, help="success rate whose first time is reported")
     parser.add_argument("--out", type=Path, default=Path("runs/learning"))
+    parser.add_argument("--from-csv", type=Path, help="no runs: the plot and table of this learning.csv, into --out")
     a = parser.parse_args()
+    if a.from_csv is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        return report(read_csv(a.from_csv), a.out, a.target)
     if a.minutes <= 0 or a.eval_freq < 1 or a.workers < 1:
         parser.error("--minutes must be positive, --eval-freq and --workers at least 1")
+    budgets = {}
+    for item in a.setting_minutes:
+        name, _, value = item.partition("=")
+        try:
+            minutes = float(value)
+        except ValueError:
+            minutes = -1.0
+        if name not in SETTINGS or not minutes > 0:
+            parser.error(
+                f"--setting-minutes {item!r}: give SETTING=MINUTES, a setting of {list(SETTINGS)}, minutes > 0"
+            )
+        budgets[name] = minutes
+    a.setting_minutes = budgets
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for setting in a.settings:
         for obs_mode in a.obs_modes:
             for seed in a.seeds:
                 rows += run(setting, obs_mode, seed, a)
-                with open(a.out / "learning.csv", "w", newline="") as f:  # after every run: a partial table
+                with atomic_path(a.out / "learning.csv") as tmp, open(tmp, "w", newline="") as f:  # after every run
                     w = csv.DictWriter(f, fieldnames=FIELDS + ("final",), extrasaction="ignore")
                     w.writeheader()
                     w.writerows(rows)
-    plot(rows, a.out / "learning.png")
-    print(f"\n{'setting':12s} {'obs':6s} {'seed':>4s} {'evals':>5s} {'best':>6s} {'final':>6s}  first >= {a.target}")
+    report(rows, a.out, a.target)
+
+
+def read_csv(path: Path) -> list[dict]:
+    """The rows of a learning.csv, typed again."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r["seed"], r["step"] = int(r["seed"]), int(r["step"])
+        for key in ("elapsed_s", "success_rate", "fail_rate", "timeout_rate"):
+            r[key] = float(r[key]) if r[key] not in ("", "None") else None
+        r["final"] = r.get("final") == "True"
+    return rows
+
+
+def report(rows: list[dict], out: Path, target: float) -> None:
+    """learning.png, and the table per run (printed and as learning.md)."""
+    plot(rows, out / "learning.png")
+    lines = [
+        f"| setting | obs | seed | env steps | wall min | best eval | final eval | sampled, last 10 rollouts | "
+        f"first eval >= {target} | first sampled rollout >= {target} |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for key in sorted({(r["setting"], r["obs_mode"], r["seed"]) for r in rows}):
         mine = [r for r in rows if (r["setting"], r["obs_mode"], r["seed"]) == key]
-        evals = [r for r in mine if not r.get("final")]
+        evals = [r for r in mine if r["kind"] == "eval" and not r.get("final")]
         final = [r for r in mine if r.get("final")][0]
-        hit = next((r for r in evals if r["success_rate"] >= a.target), None)
-        when = f"{hit['elapsed_s'] / 60:.1f} min, {hit['step']} steps ({hit['env_id']})" if hit else "not reached"
+        train = [r for r in mine if r["kind"] == "train"]
+        # The sampled policy's success over its last ten rollouts: one rollout holds only a few episodes.
+        late = float(np.mean([r["success_rate"] for r in train[-10:]])) if train else float("nan")
         best = max((r["success_rate"] for r in evals), default=float("nan"))
-        print(f"{key[0]:12s} {key[1]:6s} {key[2]:4d} {len(evals):5d} {best:6.2f} {final['success_rate']:6.2f}  {when}")
-    print(f"wrote {a.out / 'learning.csv'} and {a.out / 'learning.png'}")
+        minutes = max((r["elapsed_s"] for r in mine if r["elapsed_s"] is not None), default=0.0) / 60
+        cells = [*key, f"{final['step'] / 1000:.0f}k", f"{minutes:.1f}", f"{best:.2f}"]
+        cells += [f"{final['success_rate']:.2f} (fail {final['fail_rate']:.2f})", f"{late:.2f}"]
+        cells += [first_hit(evals, target), first_hit(train, target)]
+        lines.append("| " + " | ".join(map(str, cells)) + " |")
+    table = "\n".join(lines) + "\n"
+    with atomic_path(out / "learning.md") as tmp:
+        tmp.write_text(table)
+    print(table)
+    print(f"wrote {out / 'learning.png'} and {out / 'learning.md'}")
 
 
 if __name__ == "__main__":

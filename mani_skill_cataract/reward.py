@@ -4,6 +4,10 @@ Each is a ``gym.make`` kwarg of the env (``reward_<name>``), registered with its
 record it. The defaults make success dominate any shaping an episode can collect: 200 steps of correct cuts give at
 most 200 * 0.05 = 10 < 20, approaching from 15 mm away 1.5; the time penalty makes hovering cost; failure costs as
 much as success earns, so a timeout (at worst -2) beats a failure.
+
+``guide_per_mm`` weighs the ``technique_dense`` reward modes' shaping instead of the paper's two shaping terms: the
+decrease of the distance still to go along a textbook incision (:mod:`mani_skill_cataract.incision.guide`), 0.2 per
+mm, so a step's full-speed progress (0.2 mm) earns 4x the time penalty.
 """
 
 from __future__ import annotations
@@ -16,7 +20,8 @@ from dataclasses import asdict, dataclass, fields
 class RewardParams:
     """Per-step reward terms: ``success`` while successful, ``fail`` on failure, else ``correct`` on a step whose
     edge cuts correct tissue before the wound is opened, otherwise ``-time_penalty + distance_per_mm * delta_d``
-    (delta_d: mm closer to the cornea's centroid); in high poly minus ``technique_penalty`` per flag raised."""
+    (delta_d: mm closer to the cornea's centroid); in high poly minus ``technique_penalty`` per flag raised.
+    ``guide_per_mm``: the ``technique_dense`` modes' potential-based term, per mm of progress along the guide."""
 
     correct: float = 0.05
     success: float = 20.0
@@ -24,6 +29,7 @@ class RewardParams:
     time_penalty: float = 0.01
     distance_per_mm: float = 0.1
     technique_penalty: float = 2.0
+    guide_per_mm: float = 1.0
 
     def __post_init__(self):
         for f in fields(self):
@@ -40,5 +46,8 @@ class RewardParams:
         """The largest magnitude a step's reward can take with ``flags`` technique flags (0 in low poly), the tip
         moving at most ``max_step_mm`` per axis a step: ``normalized_dense`` divides by it."""
         penalty = flags * abs(self.technique_penalty)
-        shaping = abs(self.time_penalty) + abs(self.distance_per_mm) * math.sqrt(3) * max_step_mm
+        # A step moves the tip at most sqrt(3) max_step_mm; the guide's distance to go changes at most twice that
+        # (the length along it and the distance to it), plus a turn's blade-angle term (small, inside the margin).
+        step_mm = math.sqrt(3) * max_step_mm
+        shaping = abs(self.time_penalty) + max(abs(self.distance_per_mm), 2 * abs(self.guide_per_mm)) * step_mm
         return max(abs(self.success), abs(self.fail) + penalty, abs(self.correct) + penalty, shaping + penalty)

@@ -1,6 +1,10 @@
-"""Shared test setup: keep generated eye meshes out of the user's cache; one env per distinct kwargs per module."""
+"""Shared test setup: keep generated eye meshes out of the user's cache; one env per distinct kwargs per module;
+a small demonstration set converted for learning."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import gymnasium as gym
 import pytest
@@ -35,3 +39,18 @@ def make_env():
     yield get
     for env in envs.values():
         env.close()
+
+
+@pytest.fixture(scope="session")
+def surgeon_set(tmp_path_factory):
+    """Two high-poly episodes of the right_2 surgeon, recorded by the package's command and converted for learning:
+    state observations, pd_ee_delta_pose actions (one per recorded step), rewards in normalized_technique_dense
+    (what baselines/ppo.py's --bc-demos and baselines/gail.py's --demos take)."""
+    from mani_skill_cataract.demos.convert import convert_set
+
+    folder = tmp_path_factory.mktemp("surgeon_set")
+    cmd = [sys.executable, "-m", "mani_skill_cataract.demos", "record", "--surgeon", "right_2"]
+    out = subprocess.run(cmd + ["--stage", "high_poly", "--episodes", "2", "--out", str(folder)], capture_output=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    source = folder / "right_2-high_poly.h5"
+    return convert_set(source, "pd_ee_delta_pose", obs_mode="state", reward_mode="normalized_technique_dense")

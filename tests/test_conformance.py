@@ -239,7 +239,7 @@ def test_control_modes_take_random_actions(make_env, control_mode, stage):
 
 
 # --------------------------------------------------------------------------------------------- reward modes
-REWARD_MODES = ("dense", "normalized_dense", "sparse", "none")
+REWARD_MODES = ("dense", "normalized_dense", "sparse", "none", "technique_dense", "normalized_technique_dense")
 
 
 PLUNGE_PITCH = 1.2  # rad: steep, so that moving along the blade goes down into the tissue edge first
@@ -288,8 +288,11 @@ def test_reward_modes(make_env, stage):
         got[mode] = rewards
     assert fails[-1] and not fails[0]  # the episode did reach a failure (the sclera is wrong tissue in both stages)
     scale = make_env(**FAST, stage=stage, control_mode="pd_ee_delta_pose", reward_mode="dense").unwrapped.reward_scale
-    assert (got["normalized_dense"].abs() <= 1).all()
-    torch.testing.assert_close(got["normalized_dense"], got["dense"] / scale)
+    for paper, normalized in (("dense", "normalized_dense"), ("technique_dense", "normalized_technique_dense")):
+        assert (got[normalized].abs() <= 1).all()
+        torch.testing.assert_close(got[normalized], got[paper] / scale)
+    # Technique shaping replaces only the paper's shaping: the failure costs the same.
+    assert got["technique_dense"][-1].item() == pytest.approx(DEFAULT_REWARD["reward_fail"])
     assert set(got["sparse"].tolist()) <= {-1.0, 0.0, 1.0}
     expected_sparse = torch.tensor(successes, dtype=torch.float32) - torch.tensor(fails, dtype=torch.float32)
     assert torch.equal(got["sparse"], expected_sparse)

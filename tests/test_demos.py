@@ -20,7 +20,7 @@ import torch
 
 from mani_skill_cataract.demos import QUALIFIED_ENV_ID, DemoSetError, open_set, record_set
 from mani_skill_cataract.demos import record as record_module
-from mani_skill_cataract.demos.convert import to_affine
+from mani_skill_cataract.demos.convert import convert_set
 from mani_skill_cataract.demos.dataset import DemoTransitions
 from mani_skill_cataract.envs.cataract_incision import DEFAULT_REWARD
 from mani_skill_cataract.incision.technique import TechniqueRules
@@ -211,7 +211,7 @@ def test_maniskill_converts_observations_and_control_modes_keeping_the_successes
 
 
 def test_the_package_converts_to_affine_actions_keeping_the_successes(demo_set, tmp_path):
-    path = to_affine(demo_set, tmp_path)
+    path = convert_set(demo_set, "affine", tmp_path)
     assert path.name == f"{NAME}.none.affine.physx_cpu.h5"
     episodes = _episodes(path)
     assert [e["control_mode"] for e in episodes] == ["affine"] * EPISODES
@@ -220,6 +220,26 @@ def test_the_package_converts_to_affine_actions_keeping_the_successes(demo_set, 
         assert f["traj_0/actions"].shape[1] == 12
     for a, b in zip(_final_states(demo_set), _final_states(path), strict=True):
         assert np.array_equal(a["removed"], b["removed"])
+
+
+def test_the_package_converts_to_ee_delta_pose_one_action_per_recorded_step(demo_set, tmp_path):
+    path = convert_set(demo_set, "pd_ee_delta_pose", tmp_path, obs_mode="state", reward_mode="technique_dense")
+    assert path.name == f"{NAME}.state.pd_ee_delta_pose.physx_cpu.h5"
+    episodes = _episodes(path)
+    assert [e["control_mode"] for e in episodes] == ["pd_ee_delta_pose"] * EPISODES
+    assert np.mean([e["success"] for e in episodes]) >= 0.98
+    with h5py.File(demo_set) as f, h5py.File(path) as g:
+        for i in range(EPISODES):
+            actions = g[f"traj_{i}/actions"][()]
+            # As many steps as recorded (ManiSkill's replay pads with zero actions), none still.
+            assert actions.shape == (f[f"traj_{i}/actions"].shape[0], 6) and np.abs(actions).max() <= 1.0 + 1e-5
+            assert len(g[f"traj_{i}/rewards"]) == len(actions) and g[f"traj_{i}/obs"].ndim == 2
+    data = DemoTransitions(path, "state", "pd_ee_delta_pose")
+    assert data.reward_mode == "technique_dense" and data.rewards is not None
+    for a, b in zip(_final_states(demo_set), _final_states(path), strict=True):
+        assert np.array_equal(a["removed"], b["removed"])
+    with pytest.raises(ValueError, match="control_mode='pd_joint_delta_pos' is not accepted; give one of affine"):
+        convert_set(demo_set, "pd_joint_delta_pos", tmp_path)
 
 
 def test_maniskill_merges_two_sets_and_its_dataset_loads_a_converted_one(demo_set, replays, tmp_path):
@@ -315,7 +335,7 @@ def test_a_damaged_set_is_refused_naming_the_file_and_the_problem(copy_of, damag
     with pytest.raises(DemoSetError, match=match):
         DemoTransitions(copy_of, obs_mode="none", control_mode="pd_joint_pos")
     with pytest.raises(DemoSetError, match=match):
-        to_affine(copy_of)
+        convert_set(copy_of)
 
 
 def test_the_package_replay_names_a_corrupt_file_and_writes_nothing(copy_of):

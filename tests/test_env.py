@@ -65,12 +65,22 @@ def test_state_obs_is_the_flattened_state_dict(make_env):
     b, _ = tree.reset(seed=11)
     parts = [b["agent"]["qpos"], b["agent"]["qvel"]] + [
         b["extra"][k]
-        for k in ("tcp_pose", "edge_to_eye_distance_m", "tissue_removed", "tissue_stress_m3", "tip_depth_m")
+        for k in (
+            "tcp_pose",
+            "blade_axes",
+            "edge_to_eye_distance_m",
+            "tissue_removed",
+            "tissue_stress_m3",
+            "tip_depth_m",
+        )
     ]
     assert torch.allclose(a, torch.cat(parts, dim=1), atol=1e-7)
-    # The extras describe the tool: tcp_pose is the blade tip's pose.
+    # The extras describe the tool: tcp_pose is the blade tip's pose, blade_axes its frame's axes in the world.
     u = tree.unwrapped
     assert torch.allclose(b["extra"]["tcp_pose"], u.agent.tcp_pose.raw_pose, atol=1e-7)
+    axes = b["extra"]["blade_axes"].reshape(-1, 3, 3)  # rows: +x, +y, +z
+    expected = u.agent.tcp_pose.to_transformation_matrix()[:, :3, :3].transpose(1, 2)
+    assert torch.allclose(axes, expected, atol=1e-6)
     assert torch.allclose(b["extra"]["edge_to_eye_distance_m"][:, 0], u.edge_to_eye_distance(), atol=1e-7)
 
 
@@ -458,7 +468,7 @@ def test_the_scene_alone_observes_the_tool_and_never_ends_an_episode():
     try:
         obs, info = scene.reset(seed=3)
         task_obs, _ = task.reset(seed=3)
-        assert set(obs["extra"]) == {"tcp_pose", "edge_to_eye_distance_m"}
+        assert set(obs["extra"]) == {"tcp_pose", "blade_axes", "edge_to_eye_distance_m"}
         assert "success" not in info and "fail" not in info
         # One seed, one start: the scene and the task draw the tool's pose alike.
         assert torch.equal(obs["agent"]["qpos"], task_obs["agent"]["qpos"])

@@ -27,8 +27,9 @@ ALLOWED = {
     "envs": {"anatomy", "agents", "tissue", "incision", "reward", "rendering", "rotations", "paths"},
     "surgeons": {"anatomy", "agents", "incision", "rotations", "paths"},
     "demos": {"anatomy", "agents", "incision", "surgeons", "paths"},
+    "evaluate": {"incision", "demos", "paths"},
 }
-BELOW_ENVS = set(ALLOWED) - {"envs", "surgeons", "demos"}
+BELOW_ENVS = set(ALLOWED) - {"envs", "surgeons", "demos", "evaluate"}
 
 
 def module_name(path: Path) -> tuple[str, bool]:

@@ -12,7 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-PPO_PATH = Path(__file__).resolve().parents[1] / "baselines" / "ppo.py"
+from mani_skill_cataract.demos.dataset import DemoTransitions
+from mani_skill_cataract.demos.files import DemoSetError
+from mani_skill_cataract.demos.record import SUMMARY_KEYS
+
+REPO = Path(__file__).resolve().parents[1]
+PPO_PATH = REPO / "baselines" / "ppo.py"
 
 
 def _load_ppo():
@@ -81,16 +86,21 @@ def assert_first_event_rates(summary: dict, episodes: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------ hand-made
-def record(success, fail, truncated=None, target=0, **extra):
+def record(success, fail, truncated=None, target=0, opened=None, **extra):
     n = len(success)
-    return dict(
+    wound = {k: np.full(n, 0.5) for k in SUMMARY_KEYS}  # the wound's measures, per step
+    return wound | dict(
         success=np.array(success, bool),
         fail=np.array(fail, bool),
         truncated=np.zeros(n, bool) if truncated is None else np.array(truncated, bool),
         reward=np.arange(1.0, n + 1),
         sector=np.arange(n),
+        half=np.zeros(n, int),
+        perforations=np.ones(n, int),
         in_target_sector=np.zeros(n, bool),
-        target_sector=target,
+        target_sector=np.full(n, target),
+        incision_opened=np.zeros(n, bool) if opened is None else np.array(opened, bool),
+        blade_angle_deg=10.0 * np.arange(n),
         **extra,
     )
 
@@ -107,6 +117,19 @@ def test_a_success_as_the_first_event_counts_even_if_a_failure_follows():
     out = ppo.episode_outcome(record([0, 1, 0, 0], [0, 0, 1, 1], technique_blade_angle=[0, 0, 1, 1]))
     assert (out["success"], out["fail"], out["timeout"]) == (True, False, False)
     assert out["length"] == 2 and out["ret"] == 3 and out["technique_blade_angle"] is False
+
+
+def test_an_outcome_carries_the_incision_summary_of_the_demonstration_sets():
+    out = ppo.episode_outcome(
+        record([0, 0, 1, 1], [0, 0, 0, 0], opened=[0, 1, 1, 1], technique_blade_angle=[0, 0, 1, 1], target=4)
+    )
+    incision = out["incision"]
+    assert set(incision) == set(SUMMARY_KEYS) | {"blade_angle_deg", "flags", "success", "fail", "steps"}
+    assert incision["blade_angle_deg"] == 10.0  # when the wound opened (step 1), not at the end
+    assert incision["flags"] == ["blade_angle"] and incision["sector"] == 2 and incision["steps"] == 3
+    assert incision["success"] and not incision["fail"] and out["target_sector"] == 4
+    never = ppo.episode_outcome(record([0, 0], [0, 0], truncated=[0, 1]))["incision"]
+    assert never["blade_angle_deg"] is None and never["flags"] == []
 
 
 def test_the_time_limit_ends_an_episode_with_neither():
@@ -182,7 +205,7 @@ def test_pixels_at_tiny_sensors(runs):
             argv += [f"--{key.replace('_', '-')}", str(value)]
     result = ppo.main(argv)
     assert result.agent.encoder is not None and result.agent.config["image_shape"] == (9, 16, 16)
-    assert result.agent.config["state_dim"] == 8  # tcp pose (7) and edge distance (1)
+    assert result.agent.config["state_dim"] == 17  # tcp pose (7), blade axes (9) and edge distance (1)
     assert_finite_losses(result)
     assert_round_trip(result)
     assert_first_event_rates(result.final, 6)
@@ -240,3 +263,100 @@ def test_resume_continues_the_run(curriculum_run):
     assert result.optimizer_steps == updates(args, 128) == adam_step(result.optimizer)
     assert_finite_losses(result)
     assert_round_trip(result)
+
+
+# ------------------------------------------------------------------------------------------------------ warm start
+def test_behaviour_cloning_fits_the_demonstrations(surgeon_set):
+    args = ppo.Args(bc_demos=(str(surgeon_set),), bc_steps=600, reward_mode="normalized_technique_dense")
+    data = DemoTransitions(surgeon_set, "state", "pd_ee_delta_pose")
+    agent = ppo.Agent(data.obs.shape[1], data.actions.shape[1])
+    target = data.actions.float().clamp(-1, 1)
+
+    def action_mse():
+        with torch.no_grad():
+            return float(((agent.act(dict(state=data.obs.float()), deterministic=True) - target) ** 2).mean())
+
+    before = action_mse()
+    losses = ppo.behaviour_clone(agent, args, HIGH, torch.device("cpu"))
+    assert losses["transitions"] == len(data) and math.isfinite(losses["value_loss"])
+    assert action_mse() < 0.6 * before
+    assert torch.allclose(agent.actor_logstd, torch.full_like(agent.actor_logstd, args.bc_log_std))
+    assert float(agent.state_norm.count) > len(data) - 1  # the statistics start from the demonstrations'
+
+
+def test_a_warm_started_run_trains_on(surgeon_set, tmp_path):
+    args = tiny(
+        tmp_path,
+        env_id=HIGH,
+        bc_demos=(str(surgeon_set),),
+        bc_steps=20,
+        reward_mode="normalized_technique_dense",
+        total_timesteps=32,
+    )
+    result = ppo.train(args)
+    assert_finite_losses(result)
+    assert_round_trip(result)
+
+
+def test_warm_starts_that_do_not_fit_are_refused(surgeon_set, tmp_path):
+    agent = ppo.Agent(7, 6)
+    with pytest.raises(
+        DemoSetError,
+        match="not --reward-mode normalized_dense; convert the recorded set .* --reward-mode normalized_dense",
+    ):
+        args = ppo.Args(bc_demos=(str(surgeon_set),), reward_mode="normalized_dense")
+        ppo.behaviour_clone(agent, args, HIGH, torch.device("cpu"))
+    args = ppo.Args(bc_demos=(str(surgeon_set),), reward_mode="normalized_technique_dense")
+    with pytest.raises(DemoSetError, match="states have .* numbers, CataractIncisionHighPoly-v1's 7"):
+        ppo.behaviour_clone(agent, args, HIGH, torch.device("cpu"))
+    with pytest.raises(DemoSetError, match="its observations are 'none', not obs_mode='state'"):  # as recorded
+        ppo.behaviour_clone(agent, ppo.Args(bc_demos=(str(REPO / "demos" / "right_2-high_poly.h5"),)), HIGH, "cpu")
+    with pytest.raises(ValueError, match="--bc-demos needs --obs-mode state"):
+        ppo.behaviour_clone(agent, ppo.Args(bc_demos=("x.h5",), obs_mode="rgb"), HIGH, torch.device("cpu"))
+
+
+# ------------------------------------------------------------------------------------------------------ bad input
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (dict(env_id="PickCube-v1"), "--env-id 'PickCube-v1' is not a task of this package; accepted: .*LowPoly"),
+        (dict(control_mode="pd_ee_target"), "--control-mode 'pd_ee_target' is not accepted; give one of pd_ee_delta"),
+        (dict(curriculum=True, control_mode="pd_joint_pos"), "not accepted with --curriculum"),
+        (dict(total_timesteps=0), "--total-timesteps 0 is not accepted: give at least 1"),
+        (dict(eval_freq=-5), "--eval-freq -5 is not accepted"),
+        (dict(max_train_minutes=0.0), "--max-train-minutes 0.0 must be positive"),
+        (dict(num_minibatches=3), "--num-minibatches 3 must divide"),
+    ],
+)
+def test_bad_arguments_are_refused_before_anything_runs(tmp_path, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        ppo.train(tiny(tmp_path, **overrides))
+    assert not any(tmp_path.iterdir())  # no run folder was made
+
+
+def test_a_checkpoint_of_other_shapes_is_refused(state_run, tmp_path):
+    # The state run's policy (low poly state) into a pixel run: another observation, never a silent restart.
+    args = tiny(tmp_path, checkpoint=str(state_run[1].run_dir / "final.pt"), obs_mode="rgb", sensor_size=16)
+    with pytest.raises(ValueError, match="final.pt: its policy takes state .* this run's env has state"):
+        ppo.train(args)
+
+
+# ------------------------------------------------------------------------------------------------------ learning
+def test_ppo_learns_the_low_poly_stage_well_above_random(tmp_path):
+    """24k env steps (about 1.5 minutes here) on the technique reward: the sampled policy's episodes succeed far
+    more often than at the start, when it acts at random."""
+    args = ppo.Args(
+        runs_dir=str(tmp_path),
+        total_timesteps=24_576,
+        eval_freq=10**9,  # no evaluation until the final one
+        final_eval_episodes=1,
+        save_model=False,
+    )
+    result = ppo.train(args)
+    assert_finite_losses(result)
+    first, last = result.training[:2], result.training[-3:]
+
+    def rate(rows):
+        return sum(r["success_rate"] * r["episodes"] for r in rows) / sum(r["episodes"] for r in rows)
+
+    assert rate(last) >= 0.4 and rate(last) >= 3 * rate(first) + 0.1, (rate(first), rate(last))

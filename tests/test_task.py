@@ -168,12 +168,9 @@ def make(stage="low_poly", **kwargs):
     return gym.make("CataractIncision-v1", stage=stage, control_mode="pd_ee_delta_pose", **kwargs)
 
 
-def straight_cut(env, *, phi_deg=0.0, inside_mm=0.4, tilt_up_deg=5.0, depth_mm=3.5, withdraw=True, seed=0):
-    """Reset, put the tip 1 mm before an entry ``inside_mm`` inside the limbus at clock angle ``phi_deg`` (blade
-    pointing at the axis, tip tilted up), then push straight along the blade ``depth_mm`` and back out.
-
-    Returns the list of (reward, terminated, info) per step, stopping at termination.
-    """
+def place_before_entry(env, *, phi_deg=0.0, inside_mm=0.4, tilt_up_deg=5.0, seed=0) -> np.ndarray:
+    """Reset, put the tip 1 mm before an entry ``inside_mm`` inside the limbus at clock angle ``phi_deg``, the blade
+    pointing at the axis, tip tilted up; returns the blade's axis (world)."""
     env.reset(seed=seed)
     u = env.unwrapped
     phi, a = math.radians(phi_deg), math.radians(tilt_up_deg)
@@ -183,6 +180,17 @@ def straight_cut(env, *, phi_deg=0.0, inside_mm=0.4, tilt_up_deg=5.0, depth_mm=3
     start = np.array([r * math.cos(phi), r * math.sin(phi), z]) - 1e-3 * d
     u.agent.robot.set_qpos(torch.tensor([[*start, phi + math.pi, -a, 0.0]], dtype=torch.float32))
     u.agent.controller.reset()
+    return d
+
+
+def straight_cut(env, *, phi_deg=0.0, inside_mm=0.4, tilt_up_deg=5.0, depth_mm=3.5, withdraw=True, seed=0):
+    """Reset, put the tip 1 mm before an entry ``inside_mm`` inside the limbus at clock angle ``phi_deg`` (blade
+    pointing at the axis, tip tilted up), then push straight along the blade ``depth_mm`` and back out.
+
+    Returns the list of (reward, terminated, info) per step, stopping at termination.
+    """
+    u = env.unwrapped
+    d = place_before_entry(env, phi_deg=phi_deg, inside_mm=inside_mm, tilt_up_deg=tilt_up_deg, seed=seed)
     action = np.zeros(6, dtype=np.float32)
     action[:3] = d / np.abs(d).max()
     n = int(math.ceil((1.0 + depth_mm) * 1e-3 / (np.linalg.norm(action[:3]) * u.agent.MAX_STEP_TRANSLATION_M)))
@@ -297,6 +305,77 @@ def test_normalized_dense_and_sparse_rewards():
     assert all(-1.0 <= r <= 1.0 for r in normalized)
     sparse = [r for r, _, _ in straight_cut(make("low_poly", reward_mode="sparse"))]
     assert sparse[-1] == 1.0 and set(sparse[:-1]) == {0.0}
+
+
+def _distance_to_go_mm(env) -> float:
+    u = env.unwrapped
+    return 1e3 * float(u._distance_to_go_m()[0])
+
+
+def test_technique_reward_is_a_difference_of_potentials():
+    """technique_dense: away from success and failure each step's reward is the time penalty plus the guide's
+    potential difference, so an episode's shaping telescopes to the potential's start minus its end."""
+    env = make("low_poly", reward_mode="technique_dense")
+    env.reset(seed=4)
+    env.action_space.seed(4)
+    p = env.unwrapped.reward_params
+    start = phi = _distance_to_go_mm(env)
+    rewards = []
+    for _ in range(30):  # random moves in the air: no success, no failure
+        _, reward, terminated, _, info = env.step(env.action_space.sample())
+        assert not terminated and not bool(info["fail"][0])
+        now = _distance_to_go_mm(env)
+        assert float(reward[0]) == pytest.approx(-p.time_penalty + p.guide_per_mm * (phi - now), abs=1e-5)
+        rewards.append(float(reward[0]))
+        phi = now
+    assert sum(rewards) == pytest.approx(-30 * p.time_penalty + p.guide_per_mm * (start - phi), abs=1e-4)
+    normalized = make("low_poly", reward_mode="normalized_technique_dense")
+    normalized.reset(seed=4)
+    normalized.action_space.seed(4)
+    scale = normalized.unwrapped.reward_scale
+    np.testing.assert_allclose(
+        [float(normalized.step(normalized.action_space.sample())[1][0]) * scale for _ in range(30)], rewards, atol=1e-5
+    )
+
+
+def test_technique_reward_pays_the_textbook_path_and_not_the_paper_shaping():
+    """Pushing along the blade from outside an entry inside the limbus brings the guide's distance to go down step
+    by step, to success; the paper's cornea-cutting bonus is not paid in this mode."""
+    env = make("low_poly", target_sector="right_2", reward_mode="technique_dense")
+    steps = straight_cut(env)
+    assert steps[-1][1] and bool(steps[-1][2]["success"][0])
+    p = env.unwrapped.reward_params
+    shaping = [r for r, _, _ in steps[:-1]]
+    assert all(r > 0 for r in shaping)  # every step along the blade's axis is progress
+    assert not any(r == pytest.approx(p.correct) for r in shaping)
+    # On the guide's line (1 mm before its entry, the blade along it), a sideways push across the blade costs.
+    axis = place_before_entry(env, inside_mm=0.75)
+    before = _distance_to_go_mm(env)
+    side = np.cross(axis, [0.0, 0.0, 1.0])
+    action = np.zeros(6, dtype=np.float32)
+    action[:3] = side / np.abs(side).max()
+    _, reward, _, _, _ = env.step(action)
+    assert _distance_to_go_mm(env) > before + 0.1 and float(reward[0]) < -p.time_penalty
+
+
+def test_technique_reward_guides_the_surgeon_to_zero_in_high_poly():
+    """The reference surgeon's clean incision ends with the guide's distance to go at zero (the blade out of an
+    opened wound), having collected positive shaping on the way."""
+    from mani_skill_cataract.surgeons import ReferenceSurgeon
+
+    env = make("high_poly", reward_mode="technique_dense")
+    _, info = env.reset(seed=1)
+    surgeon = ReferenceSurgeon(env)
+    surgeon.reset(1, info)
+    start, rewards = _distance_to_go_mm(env), []
+    for _ in range(200):
+        _, reward, terminated, truncated, info = env.step(surgeon.act())
+        rewards.append(float(reward[0]))
+        if terminated or truncated:
+            break
+    assert bool(info["success"][0])
+    assert _distance_to_go_mm(env) == pytest.approx(0.0, abs=1e-6) and start > 5.0
+    assert sum(rewards[:-1]) > 0
 
 
 def test_target_sector_is_drawn_seeded_kept_in_state_and_observable():

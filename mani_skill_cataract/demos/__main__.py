@@ -14,14 +14,13 @@ from typing import Literal
 
 import tyro
 
-from mani_skill_cataract.demos.convert import to_affine
-from mani_skill_cataract.demos.files import DemoSetError, atomic_path
+from mani_skill_cataract.demos.convert import ACTIONS, convert_set
+from mani_skill_cataract.demos.files import REPO_DEMOS, DemoSetError, atomic_path
 from mani_skill_cataract.demos.record import record_set
 from mani_skill_cataract.demos.show import show_sets
 from mani_skill_cataract.demos.stats import find_sets, markdown_table
 from mani_skill_cataract.surgeons.profiles import SURGEONS
 
-REPO_DEMOS = Path(__file__).resolve().parents[2] / "demos"
 BUNDLED_EPISODES = 50
 TABLE_BEGIN, TABLE_END = (
     "<!-- table: python -m mani_skill_cataract.demos table demos --readme -->",
@@ -114,17 +113,28 @@ def show(paths: tyro.conf.Positional[list[Path]], out: Path, episodes: int = 4, 
         print(f"wrote {path}")
 
 
-def convert(path: tyro.conf.Positional[Path], out: Path | None = None, obs_mode: str = "none") -> None:
+def convert(
+    path: tyro.conf.Positional[Path],
+    out: Path | None = None,
+    control_mode: str = "affine",
+    obs_mode: str = "none",
+    reward_mode: str | None = None,
+) -> None:
     """Convert a pd_joint_pos set into the reference paper's affine actions (ManiSkill's replay converts only into
-    its *ee* and joint-delta modes), written as NAME.<obs mode>.affine.physx_cpu.h5 (+ .json).
+    its *ee* and joint-delta modes) or into pd_ee_delta_pose with one action per recorded step (ManiSkill's replay
+    pads its conversion with zero actions), written as NAME.<obs mode>.<control mode>.physx_cpu.h5 (+ .json).
 
     Args:
         path: the set.
         out: folder of the converted set; default: beside the set.
+        control_mode: affine or pd_ee_delta_pose.
         obs_mode: observations to record with it (none: replay makes them later).
+        reward_mode: rewards to record with it (default: the set's reward mode).
     """
+    if control_mode not in ACTIONS:
+        raise SystemExit(f"--control-mode {control_mode!r} is not accepted; give one of {', '.join(ACTIONS)}")
     try:
-        print(to_affine(path, out, obs_mode=obs_mode))
+        print(convert_set(path, control_mode, out, obs_mode=obs_mode, reward_mode=reward_mode))
     except DemoSetError as e:
         raise SystemExit(str(e)) from None
 

@@ -68,7 +68,8 @@ class DemoTransitions(Dataset):
                     f"{h5_path}: its actions are in control mode {modes}, not control_mode={control_mode!r}; "
                     f"convert it with replay_trajectory -c {control_mode} (or mani_skill_cataract.demos convert)"
                 )
-            obs, next_obs, actions, terminated = [], [], [], []
+            self.reward_mode = kwargs.get("reward_mode")
+            obs, next_obs, actions, terminated, rewards = [], [], [], [], []
             for ep in episodes:
                 group = f[f"traj_{ep['episode_id']}"]
                 if "obs" not in group:
@@ -78,6 +79,8 @@ class DemoTransitions(Dataset):
                 next_obs.append(_map(o, lambda x: x[1:]))
                 actions.append(group["actions"][()])
                 terminated.append(group["terminated"][()])
+                if "rewards" in group:
+                    rewards.append(group["rewards"][()])
         if not episodes:
             raise DemoSetError(f"{h5_path}: no {'successful ' if success_only else ''}episodes")
         tensor = lambda x: torch.as_tensor(x, device=device)  # noqa: E731
@@ -85,8 +88,27 @@ class DemoTransitions(Dataset):
         self.next_obs = _map(_cat(next_obs), tensor)
         self.actions = tensor(np.concatenate(actions))
         self.terminated = tensor(np.concatenate(terminated))
+        # Rewards as the recorder or replay computed them (in ``reward_mode``), when the set has them.
+        self.rewards = tensor(np.concatenate(rewards)).float() if len(rewards) == len(episodes) else None
+        self.lengths = [len(a) for a in actions]
         self.episodes = len(episodes)
         self.obs_mode, self.control_mode = obs_mode, control_mode
+
+    def returns(self, gamma: float) -> torch.Tensor:
+        """Each step's discounted return to the end of its episode (a value target), from the set's rewards."""
+        if self.rewards is None:
+            raise DemoSetError(
+                "the set has no rewards: replay it with --record-rewards (and --reward-mode) to store them"
+            )
+        out = torch.empty_like(self.rewards)
+        end = 0
+        for n in self.lengths:
+            start, end = end, end + n
+            acc = 0.0
+            for t in range(end - 1, start - 1, -1):
+                acc = float(self.rewards[t]) + gamma * acc
+                out[t] = acc
+        return out
 
     def __len__(self) -> int:
         return len(self.actions)

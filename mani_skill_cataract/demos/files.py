@@ -20,6 +20,7 @@ from mani_skill.utils.io_utils import CustomJsonEncoder
 ENV_ID = "CataractIncision-v1"
 # The id the files carry: gym.make imports the plugin from it, so ManiSkill's own tools (replay_trajectory,
 # merge_trajectory, ManiSkillTrajectoryDataset) work on the sets without this package's wrappers.
+REPO_DEMOS = Path(__file__).resolve().parents[2] / "demos"  # the checkout's bundled sets
 QUALIFIED_ENV_ID = f"mani_skill_cataract:{ENV_ID}"
 ENV_IDS = (ENV_ID, QUALIFIED_ENV_ID)
 # Tissue states are wide (a bit per voxel), change little from step to step and are zero almost everywhere: chunks

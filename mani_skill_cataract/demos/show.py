@@ -188,6 +188,19 @@ def grid(episodes: list[ShownEpisode], step: int | None = None) -> np.ndarray:
     return np.concatenate([x for t in tiles for x in (t, gap)][:-1], axis=1)
 
 
+def sector_frame(ax, layout: SectorLayout, limbus_mm: float, r_min: float, r_max: float, fontsize: int) -> None:
+    """A polar wound plot's frame: the limbus dashed, the sectors' boundaries and names, whole-mm radii."""
+    ring = np.linspace(0, 2 * math.pi, 361)
+    ax.plot(ring, np.full_like(ring, limbus_mm), "--", color="0.4", lw=1)
+    for i, sector in enumerate(SECTOR_NAMES):
+        lo, hi = layout.sector_bounds_rad(i)
+        ax.plot([lo, lo], [r_min, r_max], color="0.25", lw=1.2)
+        ax.text((lo + hi) / 2, limbus_mm + 0.55, sector, ha="center", va="center", fontsize=fontsize, color="0.15")
+    ax.set_rlim(r_min, r_max)
+    ax.set_rticks(np.arange(math.ceil(r_min), r_max, 1.0))  # whole mm: the sector labels stay clear of them
+    ax.set_thetagrids(range(0, 360, 30), fontsize=fontsize)
+
+
 def wound_figure(metas: list[dict], names: list[str]) -> Figure:
     """The polar plot of every episode's external wound (clock angle; mm from the optical axis: the default eye's
     limbus radius less the entry's distance inside it), a colour per surgeon, filled circles for successes and
@@ -219,15 +232,7 @@ def wound_figure(metas: list[dict], names: list[str]) -> Figure:
             if sel:
                 t, r = zip(*sel)
                 ax.scatter(t, r, marker=marker, s=36, color=colours(i % 10), alpha=0.85, linewidths=1.5, zorder=3)
-    ring = np.linspace(0, 2 * math.pi, 361)
-    ax.plot(ring, np.full_like(ring, limbus_mm), "--", color="0.4", lw=1)
-    for i, sector in enumerate(SECTOR_NAMES):
-        lo, hi = layout.sector_bounds_rad(i)
-        ax.plot([lo, lo], [r_min, r_max], color="0.25", lw=1.2)
-        ax.text((lo + hi) / 2, limbus_mm + 0.55, sector, ha="center", va="center", fontsize=9, color="0.15")
-    ax.set_rlim(r_min, r_max)
-    ax.set_rticks(np.arange(math.ceil(r_min), r_max, 1.0))  # whole mm: the sector labels stay clear of them
-    ax.set_thetagrids(range(0, 360, 30))
+    sector_frame(ax, layout, limbus_mm, r_min, r_max, fontsize=9)
     ax.set_rlabel_position(75)
     ax.set_title(
         f"external wounds of {len(radii)} episodes{unplaced}, {layout_name} sectors\n"

@@ -9,7 +9,9 @@ from mani_skill.utils.registration import register_env
 
 from mani_skill_cataract.envs.cataract_scene import CataractSceneEnv
 from mani_skill_cataract.incision import SECTOR_NAMES, TECHNIQUE_FLAGS, IncisionTracker, SectorLayout, TechniqueRules
+from mani_skill_cataract.incision.guide import IncisionGuide
 from mani_skill_cataract.incision.sectors import check_sector, check_sectors
+from mani_skill_cataract.incision.tracker import OPENED_WIDTH_FRACTION
 from mani_skill_cataract.incision.wound import wound_geometry
 from mani_skill_cataract.reward import RewardParams
 from mani_skill_cataract.tissue import TissueModel, check_voxel_size
@@ -53,6 +55,14 @@ class CataractIncisionEnv(CataractSceneEnv):
     ``reward_technique_penalty`` per technique flag raised this step. ``normalized_dense`` divides by the largest
     magnitude (:attr:`reward_scale`); ``sparse`` is success minus fail.
 
+    **Reward** (``technique_dense``, not the paper's; ``normalized_technique_dense`` divides it by
+    :attr:`reward_scale`): potential-based shaping toward proper technique. The same success, failure, time and
+    technique terms, with the paper's two shaping terms (the approach to the cornea's centroid, which leads the tip
+    to the central cornea above the lens, and the per-step bonus for cutting cornea anywhere) replaced by
+    ``reward_guide_per_mm * (phi_before - phi_now)``, phi the distance (mm) still to go along a textbook incision at
+    the blade's heading (:mod:`mani_skill_cataract.incision.guide`). A difference of potentials leaves the optimal
+    policies of the task's success and failure terms as they were (Ng et al. 1999).
+
     Keyword arguments (beyond the scene's):
 
     - ``voxel_size_m``: edge of the tissue's voxels (default 0.05 mm; the paper used 0.01 mm); the scene without
@@ -79,7 +89,14 @@ class CataractIncisionEnv(CataractSceneEnv):
     incision's state are part of the env state (``get_state_dict()["tissue"]``, ``["task"]``).
     """
 
-    SUPPORTED_REWARD_MODES = ["dense", "normalized_dense", "sparse", "none"]
+    SUPPORTED_REWARD_MODES = [
+        "dense",
+        "normalized_dense",
+        "sparse",
+        "none",
+        "technique_dense",
+        "normalized_technique_dense",
+    ]
     tissue: TissueModel
     incision: IncisionTracker
 
@@ -98,6 +115,7 @@ class CataractIncisionEnv(CataractSceneEnv):
         reward_time_penalty: float = DEFAULT_REWARD["reward_time_penalty"],
         reward_distance_per_mm: float = DEFAULT_REWARD["reward_distance_per_mm"],
         reward_technique_penalty: float = DEFAULT_REWARD["reward_technique_penalty"],
+        reward_guide_per_mm: float = DEFAULT_REWARD["reward_guide_per_mm"],
         **kwargs: Any,
     ):
         if voxel_size_m is None:
@@ -118,6 +136,7 @@ class CataractIncisionEnv(CataractSceneEnv):
             time_penalty=reward_time_penalty,
             distance_per_mm=reward_distance_per_mm,
             technique_penalty=reward_technique_penalty,
+            guide_per_mm=reward_guide_per_mm,
         )
         super().__init__(**kwargs)
 
@@ -141,6 +160,8 @@ class CataractIncisionEnv(CataractSceneEnv):
             self.target_sectors,
         )
         self.eye_scene.build_wound(self.tissue, drawn=self._makes_images and self._render_device is not None)
+        reach_m = -self.agent.blade.shoulder_x_m * OPENED_WIDTH_FRACTION
+        self.guide = IncisionGuide(self.eye, self.technique_rules, reach_m, angle_term=self.stage == "high_poly")
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         target = options.get("target_sector")  # reset(options=dict(target_sector=...)): this episode's
@@ -201,6 +222,28 @@ class CataractIncisionEnv(CataractSceneEnv):
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return self.compute_dense_reward(obs, action, info) / self.reward_scale
 
+    def _distance_to_go_m(self) -> torch.Tensor:
+        return self.guide.distance_to_go_m(self.tool_reading(), self.incision.opened, self.tissue.torn_area_m2)
+
+    def compute_technique_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        p = self.reward_params
+        # Shaping: a time penalty, and the potential's decrease (mm along the guide this step).
+        progress_mm = 1e3 * (self._guide_before - self._distance_to_go_m())
+        reward = -p.time_penalty + p.guide_per_mm * progress_mm
+        # The end and technique, as in the paper's reward.
+        reward = torch.where(info["fail"], p.fail, reward)
+        reward = torch.where(info["success"], p.success, reward)
+        if self.stage == "high_poly":
+            reward = reward - p.technique_penalty * self.incision.new_flags.sum(1)
+        return reward.float()
+
+    def get_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        if self.reward_mode == "technique_dense":
+            return self.compute_technique_dense_reward(obs, action, info)
+        if self.reward_mode == "normalized_technique_dense":
+            return self.compute_technique_dense_reward(obs, action, info) / self.reward_scale
+        return super().get_reward(obs, action, info)
+
     @property
     def reward_scale(self) -> float:
         """The largest magnitude a dense reward step can take: ``normalized_dense`` divides by it."""
@@ -215,6 +258,8 @@ class CataractIncisionEnv(CataractSceneEnv):
     # ---------------------------------------------------------------------------------------------- stepping
     def _before_control_step(self):
         self._tcp_before = self.agent.tcp_raw_pose.clone()
+        if self.reward_mode in ("technique_dense", "normalized_technique_dense"):
+            self._guide_before = self._distance_to_go_m()
 
     def _after_control_step(self):
         super()._after_control_step()

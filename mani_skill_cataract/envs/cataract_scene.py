@@ -76,8 +76,9 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
       keeps its orientation, as in ``pd_ee_delta_pos``, with the 6-number action of the full mode. The curriculum's
       low-poly stage (``CataractIncisionLowPoly-v1``) holds it, so one policy, with its spaces, carries over.
 
-    Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternion of the blade tip) and
-    ``edge_to_eye_distance_m`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
+    Observation extras (``obs["extra"]``): ``tcp_pose`` (7: position, wxyz quaternion of the blade tip),
+    ``blade_axes`` (9: the tool's +x (where the tip points), +y (across the width) and +z (face normal) in the world,
+    one after the other) and ``edge_to_eye_distance_m`` (1, metres: signed distance from the blade's sharp edge to the eye's outer surface,
     negative once the edge is in tissue).
     """
 
@@ -267,7 +268,13 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
 
     def _get_obs_extra(self, info: dict):
         tool = self.tool_reading()
-        return dict(tcp_pose=tool.pose, edge_to_eye_distance_m=tool.edge_to_eye_m[:, None])
+        # The blade's axes as well as its quaternion: cutting is moving along +x, which the axes give linearly and a
+        # quaternion (sign-ambiguous, quadratic in its components) does not.
+        return dict(
+            tcp_pose=tool.pose,
+            blade_axes=tool.rotation.transpose(1, 2).reshape(-1, 9).float(),
+            edge_to_eye_distance_m=tool.edge_to_eye_m[:, None],
+        )
 
     def edge_to_eye_distance(self) -> torch.Tensor:
         """(B,) signed distance (m) from the blade's sharp edge to the eye's outer surface."""

@@ -24,6 +24,7 @@ from mani_skill_cataract.incision.wound import (
     surface_voxels,
     tunnel_length,
 )
+from mani_skill_cataract.rotations import quat_to_matrices
 from mani_skill_cataract.tissue import TissueModel
 from mani_skill_cataract.tissue.arrays import state_rows
 
@@ -65,6 +66,12 @@ class ToolReading:
     def edge_to_eye_m(self) -> torch.Tensor:
         """(B,) the sharp edge's signed distance to the eye: positive once all of it is outside."""
         return self.edge_distance_m.amin(1)
+
+    @cached_property
+    def rotation(self) -> torch.Tensor:
+        """(B, 3, 3) the blade's rotation: its columns the tool's axes in the world, +x the tip's direction, +y across
+        the width, +z the face normal."""
+        return quat_to_matrices(self.pose[:, 3:7])[:, 0]
 
     @cached_property
     def blade_angle_deg(self) -> torch.Tensor:
