@@ -9,7 +9,7 @@ import torch
 from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion  # wxyz
 
 from mani_skill_cataract.anatomy import Eye, EyeParams
-from mani_skill_cataract.incision.guide import ANGLE_MM_PER_DEG, STANDOFF_M, TEAR_MM_PER_MM2, IncisionGuide
+from mani_skill_cataract.incision.guide import ANGLE_MM_PER_DEG, TEAR_MM_PER_MM2, IncisionGuide
 from mani_skill_cataract.incision.technique import TechniqueRules
 from mani_skill_cataract.incision.tracker import ToolReading
 from mani_skill_cataract.rotations import euler_zyx_to_matrix
@@ -59,7 +59,6 @@ def test_progress_along_the_blade_counts_metre_for_metre(eye):
     assert steps == pytest.approx([1e-3] * 3, abs=2e-6)
     # At the entry: the stand-off is behind it; still to go, the cut and then the withdrawal of as much.
     assert distances[1] == pytest.approx(2 * g.cut_m, abs=2e-6)
-    assert STANDOFF_M > 1e-3  # the first point lay on the guide, not before its start
 
 
 def test_the_guide_follows_the_blade_heading_and_charges_distance_from_its_line(eye):

@@ -258,7 +258,7 @@ class CataractIncisionEnv(CataractSceneEnv):
     # ---------------------------------------------------------------------------------------------- stepping
     def _before_control_step(self):
         self._tcp_before = self.agent.tcp_raw_pose.clone()
-        if self.reward_mode in ("technique_dense", "normalized_technique_dense"):
+        if self.reward_mode.endswith("technique_dense"):  # the potential only where the reward reads it
             self._guide_before = self._distance_to_go_m()
 
     def _after_control_step(self):
