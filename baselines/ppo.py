@@ -152,6 +152,12 @@ class Args:
     """gradient steps (minibatches of 256) of the warm start"""
     bc_log_std: float = -1.0
     """log standard deviation of the policy after the warm start: PPO explores this close to the cloned actions"""
+    bc_coef: float = 0.0
+    """weight of a cloning term on --bc-demos in every PPO minibatch's loss (the policy mean's squared error on
+    their actions), which keeps the policy near the demonstrations while PPO improves on them, as DAPG
+    (Rajeswaran et al. 2018) does; 0: the demonstrations only warm-start"""
+    bc_coef_decay: float = 1.0
+    """the cloning term's weight is multiplied by this after every PPO iteration (DAPG decays it)"""
     checkpoint: str | None = None
     """fine-tune from the policy of this checkpoint (weights and observation statistics; a fresh optimizer)"""
     resume: str | None = None
@@ -407,11 +413,23 @@ def make_agent(obs: dict[str, torch.Tensor], action_dim: int, init_log_std: floa
 
 
 # ------------------------------------------------------------------------------------------------------ warm start
-def behaviour_clone(agent: Agent, args: Args, env_id: str, device: torch.device) -> dict[str, float]:
-    """Warm-start ``agent`` on the demonstration sets ``args.bc_demos``: its state statistics from theirs, the
-    policy's mean regressed on their actions, the critic on their discounted returns (so that PPO's first advantages
-    are not the noise of an untrained critic), then the log-std set to ``args.bc_log_std``. Returns the last losses.
-    """
+@dataclass
+class Demos:
+    """The demonstration sets' transitions for cloning: states, actions (clipped to the action space), discounted
+    returns in the run's reward mode."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    returns: torch.Tensor
+
+    def sample(self, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        mb = torch.randint(len(self.obs), (size,), device=self.obs.device)
+        return self.obs[mb], self.actions[mb], self.returns[mb]
+
+
+def load_demos(args: Args, env_id: str, state_dim: int, device: torch.device) -> Demos:
+    """``args.bc_demos``, checked against the run: state observations of ``state_dim`` numbers, rewards in
+    ``--reward-mode``."""
     if args.obs_mode != "state":
         raise ValueError(f"--bc-demos needs --obs-mode state (got {args.obs_mode!r}): the sets hold state observations")
     sets = [DemoTransitions(path, "state", "pd_ee_delta_pose", device=device) for path in args.bc_demos]
@@ -421,29 +439,42 @@ def behaviour_clone(agent: Agent, args: Args, env_id: str, device: torch.device)
                 f"{path}: its rewards are {data.reward_mode!r}, not --reward-mode {args.reward_mode}; convert the "
                 f"recorded set with python -m mani_skill_cataract.demos convert ... --reward-mode {args.reward_mode}"
             )
-        if data.obs.shape[1] != agent.config["state_dim"]:
+        if data.obs.shape[1] != state_dim:
+            target = " (--observe-target: convert it with --observe-target)" if args.observe_target else ""
             raise DemoSetError(
-                f"{path}: its states have {data.obs.shape[1]} numbers, {env_id}'s {agent.config['state_dim']}: "
+                f"{path}: its states have {data.obs.shape[1]} numbers, {env_id}'s {state_dim}{target}: "
                 "convert the recorded set again with this env's observations"
             )
-    obs = torch.cat([d.obs for d in sets]).float()
-    actions = torch.cat([d.actions for d in sets]).float().clamp(-1.0, 1.0)
-    returns = torch.cat([d.returns(args.gamma) for d in sets])
-    agent.state_norm.update(obs)
+    return Demos(
+        obs=torch.cat([d.obs for d in sets]).float(),
+        actions=torch.cat([d.actions for d in sets]).float().clamp(-1.0, 1.0),
+        returns=torch.cat([d.returns(args.gamma) for d in sets]),
+    )
+
+
+def bc_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Squared error of the policy's mean on demonstrated actions."""
+    return ((agent.actor_mean(agent.features(dict(state=obs))) - actions) ** 2).mean()
+
+
+def behaviour_clone(agent: Agent, args: Args, demos: Demos) -> dict[str, float]:
+    """Warm-start ``agent`` on ``demos``: its state statistics from theirs, the policy's mean regressed on their
+    actions, the critic on their discounted returns (so that PPO's first advantages are not the noise of an
+    untrained critic), then the log-std set to ``args.bc_log_std``. Returns the last losses."""
+    agent.state_norm.update(demos.obs)
     optimizer = torch.optim.Adam(
         list(agent.actor_mean.parameters()) + list(agent.critic.parameters()), lr=args.learning_rate
     )
     for _ in tqdm(range(args.bc_steps), desc="behaviour cloning", unit="step", leave=False):
-        mb = torch.randint(len(obs), (256,), device=device)
-        x = agent.features(dict(state=obs[mb]))
-        bc_loss = ((agent.actor_mean(x) - actions[mb]) ** 2).mean()
-        v_loss = 0.5 * ((agent.critic(x).squeeze(-1) - returns[mb]) ** 2).mean()
+        obs, actions, returns = demos.sample(256)
+        action_loss = bc_loss(agent, obs, actions)
+        v_loss = 0.5 * ((agent.get_value(dict(state=obs)) - returns) ** 2).mean()
         optimizer.zero_grad()
-        (bc_loss + v_loss).backward()
+        (action_loss + v_loss).backward()
         optimizer.step()
     with torch.no_grad():
         agent.actor_logstd.fill_(args.bc_log_std)
-    return dict(bc_loss=bc_loss.item(), value_loss=v_loss.item(), transitions=len(obs))
+    return dict(bc_loss=action_loss.item(), value_loss=v_loss.item(), transitions=len(demos.obs))
 
 
 # ------------------------------------------------------------------------------------------------------ advantages
@@ -706,6 +737,10 @@ def check_args(args: Args) -> None:
         raise ValueError(
             f"--control-mode {args.control_mode!r} is not accepted; give one of {', '.join(CONTROL_MODES)}"
         )
+    if args.bc_coef < 0 or not 0 < args.bc_coef_decay <= 1:
+        raise ValueError(f"--bc-coef {args.bc_coef} / --bc-coef-decay {args.bc_coef_decay}: give >= 0 / in (0, 1]")
+    if args.bc_coef > 0 and not args.bc_demos:
+        raise ValueError(f"--bc-coef {args.bc_coef} needs demonstrations to clone: give --bc-demos")
     if args.curriculum and args.control_mode is not None:
         raise ValueError("--control-mode is not accepted with --curriculum: its stages fix pd_ee_delta_pose")
 
@@ -789,8 +824,9 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 ckpt = load_checkpoint(args.checkpoint, device)
                 check_policy_fits(ckpt["agent_config"], agent, args.checkpoint)
                 agent.load_state_dict(ckpt["agent"])
-            if resumed is None and args.bc_demos:
-                bc = behaviour_clone(agent, args, env_id, device)
+            demos = load_demos(args, env_id, agent.config["state_dim"], device) if args.bc_demos else None
+            if resumed is None and demos is not None and args.bc_steps > 0:
+                bc = behaviour_clone(agent, args, demos)
                 tqdm.write(f"behaviour cloning on {bc['transitions']} transitions: action MSE {bc['bc_loss']:.4f}")
                 for key, value in bc.items():
                     writer.add_scalar(f"bc/{key}", value, 0)
@@ -855,6 +891,8 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             b_actions, b_logprobs = actions.reshape(batch_size, -1), logprobs.reshape(-1)
             b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
             clipfracs = []
+            bc_coef = args.bc_coef * args.bc_coef_decay ** (progress["global_step"] // batch_size - 1)
+            demo_loss = torch.zeros(())
             for _ in range(args.update_epochs):
                 order = torch.randperm(batch_size, device=device)
                 for start in range(0, batch_size, minibatch_size):
@@ -880,6 +918,9 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                         v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
                     entropy_loss = entropy.mean()
                     loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+                    if bc_coef > 0:
+                        demo_loss = bc_loss(agent, *demos.sample(minibatch_size)[:2])
+                        loss = loss + bc_coef * demo_loss
                     optimizer.zero_grad()
                     loss.backward()
                     nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
@@ -905,6 +946,8 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 approx_kl=approx_kl.item(),
                 clipfrac=float(np.mean(clipfracs)),
                 explained_variance=explained_var,
+                bc_loss=demo_loss.item(),
+                bc_coef=bc_coef,
             )
             losses.append(iteration_losses)
             for key, value in iteration_losses.items():

@@ -23,6 +23,7 @@ from mani_skill_cataract.demos import record as record_module
 from mani_skill_cataract.demos.convert import convert_set
 from mani_skill_cataract.demos.dataset import DemoTransitions
 from mani_skill_cataract.envs.cataract_incision import DEFAULT_REWARD
+from mani_skill_cataract.incision.sectors import check_sector
 from mani_skill_cataract.incision.technique import TechniqueRules
 from mani_skill_cataract.surgeons import SurgeonParams, surgeon
 
@@ -240,6 +241,25 @@ def test_the_package_converts_to_ee_delta_pose_one_action_per_recorded_step(demo
         assert np.array_equal(a["removed"], b["removed"])
     with pytest.raises(ValueError, match="control_mode='pd_joint_delta_pos' is not accepted; give one of affine"):
         convert_set(demo_set, "pd_joint_delta_pos", tmp_path)
+
+
+def test_a_conversion_can_observe_the_target_sector(demo_set, tmp_path):
+    # The same states with the target's one-hot (the surgeon's sector, the env's target when recorded) among them.
+    plain = convert_set(demo_set, "pd_ee_delta_pose", tmp_path, obs_mode="state")
+    told = convert_set(demo_set, "pd_ee_delta_pose", tmp_path, obs_mode="state", observe_target=True)
+    assert told.name == f"{NAME}.state+target.pd_ee_delta_pose.physx_cpu.h5"
+    with h5py.File(plain) as f, h5py.File(told) as g:
+        a, b = f["traj_0/obs"][()], g["traj_0/obs"][()]
+    assert b.shape == (a.shape[0], a.shape[1] + 6)
+    one_hot = np.eye(6)[check_sector(SURGEON)]
+    where = [
+        k
+        for k in range(a.shape[1] + 1)
+        if np.array_equal(b[:, :k], a[:, :k])
+        and np.array_equal(b[:, k + 6 :], a[:, k:])
+        and (b[:, k : k + 6] == one_hot).all()
+    ]
+    assert len(where) == 1
 
 
 def test_maniskill_merges_two_sets_and_its_dataset_loads_a_converted_one(demo_set, replays, tmp_path):

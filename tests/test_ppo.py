@@ -277,7 +277,7 @@ def test_behaviour_cloning_fits_the_demonstrations(surgeon_set):
             return float(((agent.act(dict(state=data.obs.float()), deterministic=True) - target) ** 2).mean())
 
     before = action_mse()
-    losses = ppo.behaviour_clone(agent, args, HIGH, torch.device("cpu"))
+    losses = ppo.behaviour_clone(agent, args, ppo.load_demos(args, HIGH, data.obs.shape[1], torch.device("cpu")))
     assert losses["transitions"] == len(data) and math.isfinite(losses["value_loss"])
     assert action_mse() < 0.6 * before
     assert torch.allclose(agent.actor_logstd, torch.full_like(agent.actor_logstd, args.bc_log_std))
@@ -298,21 +298,51 @@ def test_a_warm_started_run_trains_on(surgeon_set, tmp_path):
     assert_round_trip(result)
 
 
+def test_the_cloning_term_keeps_ppo_near_the_demonstrations(surgeon_set, tmp_path):
+    # Same seed, same warm start, same rollouts' worth of updates; with the DAPG term the mean action stays nearer
+    # the surgeon's than without it, and the term's weight decays as asked.
+    data = DemoTransitions(surgeon_set, "state", "pd_ee_delta_pose")
+    target = data.actions.float().clamp(-1, 1)
+    mse, runs = {}, {}
+    for coef in (0.0, 2.0):
+        args = tiny(
+            tmp_path / f"coef_{coef}",
+            env_id=HIGH,
+            bc_demos=(str(surgeon_set),),
+            bc_steps=300,
+            bc_coef=coef,
+            bc_coef_decay=0.5,
+            learning_rate=3e-3,
+            reward_mode="normalized_technique_dense",
+            total_timesteps=96,
+        )
+        runs[coef] = result = ppo.train(args)
+        with torch.no_grad():
+            mse[coef] = float(
+                ((result.agent.act(dict(state=data.obs.float()), deterministic=True) - target) ** 2).mean()
+            )
+    assert mse[2.0] < mse[0.0]
+    assert [row["bc_coef"] for row in runs[2.0].losses] == [2.0, 1.0, 0.5]
+    assert all(row["bc_loss"] > 0 for row in runs[2.0].losses)
+    assert all(row["bc_loss"] == 0 for row in runs[0.0].losses)
+
+
 def test_warm_starts_that_do_not_fit_are_refused(surgeon_set, tmp_path):
-    agent = ppo.Agent(7, 6)
+    cpu = torch.device("cpu")
     with pytest.raises(
         DemoSetError,
         match="not --reward-mode normalized_dense; convert the recorded set .* --reward-mode normalized_dense",
     ):
-        args = ppo.Args(bc_demos=(str(surgeon_set),), reward_mode="normalized_dense")
-        ppo.behaviour_clone(agent, args, HIGH, torch.device("cpu"))
-    args = ppo.Args(bc_demos=(str(surgeon_set),), reward_mode="normalized_technique_dense")
-    with pytest.raises(DemoSetError, match="states have .* numbers, CataractIncisionHighPoly-v1's 7"):
-        ppo.behaviour_clone(agent, args, HIGH, torch.device("cpu"))
+        ppo.load_demos(ppo.Args(bc_demos=(str(surgeon_set),), reward_mode="normalized_dense"), HIGH, 7, cpu)
+    args = ppo.Args(bc_demos=(str(surgeon_set),), reward_mode="normalized_technique_dense", observe_target=True)
+    with pytest.raises(
+        DemoSetError, match="states have .* numbers, CataractIncisionHighPoly-v1's 7 .*--observe-target"
+    ):
+        ppo.load_demos(args, HIGH, 7, cpu)
     with pytest.raises(DemoSetError, match="its observations are 'none', not obs_mode='state'"):  # as recorded
-        ppo.behaviour_clone(agent, ppo.Args(bc_demos=(str(REPO / "demos" / "right_2-high_poly.h5"),)), HIGH, "cpu")
+        ppo.load_demos(ppo.Args(bc_demos=(str(REPO / "demos" / "right_2-high_poly.h5"),)), HIGH, 7, cpu)
     with pytest.raises(ValueError, match="--bc-demos needs --obs-mode state"):
-        ppo.behaviour_clone(agent, ppo.Args(bc_demos=("x.h5",), obs_mode="rgb"), HIGH, torch.device("cpu"))
+        ppo.load_demos(ppo.Args(bc_demos=("x.h5",), obs_mode="rgb"), HIGH, 7, cpu)
 
 
 # ------------------------------------------------------------------------------------------------------ bad input
@@ -326,6 +356,8 @@ def test_warm_starts_that_do_not_fit_are_refused(surgeon_set, tmp_path):
         (dict(eval_freq=-5), "--eval-freq -5 is not accepted"),
         (dict(max_train_minutes=0.0), "--max-train-minutes 0.0 must be positive"),
         (dict(num_minibatches=3), "--num-minibatches 3 must divide"),
+        (dict(bc_coef=0.5), "--bc-coef 0.5 needs demonstrations to clone: give --bc-demos"),
+        (dict(bc_coef=-1.0), "--bc-coef -1.0 / --bc-coef-decay 1.0: give >= 0 / in"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_runs(tmp_path, overrides, match):

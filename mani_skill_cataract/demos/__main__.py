@@ -119,6 +119,7 @@ def convert(
     control_mode: str = "affine",
     obs_mode: str = "none",
     reward_mode: str | None = None,
+    observe_target: bool = False,
 ) -> None:
     """Convert a pd_joint_pos set into the reference paper's affine actions (ManiSkill's replay converts only into
     its *ee* and joint-delta modes) or into pd_ee_delta_pose with one action per recorded step (ManiSkill's replay
@@ -130,11 +131,17 @@ def convert(
         control_mode: affine or pd_ee_delta_pose.
         obs_mode: observations to record with it (none: replay makes them later).
         reward_mode: rewards to record with it (default: the set's reward mode).
+        observe_target: observations with the target sector's one-hot (the surgeon's sector), for a policy that is
+            told where to cut.
     """
     if control_mode not in ACTIONS:
         raise SystemExit(f"--control-mode {control_mode!r} is not accepted; give one of {', '.join(ACTIONS)}")
     try:
-        print(convert_set(path, control_mode, out, obs_mode=obs_mode, reward_mode=reward_mode))
+        print(
+            convert_set(
+                path, control_mode, out, obs_mode=obs_mode, reward_mode=reward_mode, observe_target=observe_target
+            )
+        )
     except DemoSetError as e:
         raise SystemExit(str(e)) from None
 

@@ -54,16 +54,19 @@ def convert_set(
     out_dir: str | Path | None = None,
     obs_mode: str = "none",
     reward_mode: str | None = None,
+    observe_target: bool = False,
 ) -> Path:
     """Convert the ``pd_joint_pos`` set at ``path`` into ``control_mode`` actions (``affine`` or
     ``pd_ee_delta_pose``; observations in ``obs_mode``, rewards in ``reward_mode``, default the set's), written as
     ``NAME.<obs_mode>.<control_mode>.physx_cpu.h5`` (+ ``.json``) beside it or in ``out_dir``, ManiSkill's naming for
-    converted sets. Every episode is kept; its ``success`` says whether the converted run still succeeded."""
+    converted sets. Every episode is kept; its ``success`` says whether the converted run still succeeded.
+    ``observe_target`` records the observations of an env made with ``observe_target=True`` (the target sector's
+    one-hot, which in a recording is the surgeon's sector), named ``NAME.<obs_mode>+target...``."""
     if control_mode not in ACTIONS:
         raise ValueError(f"control_mode={control_mode!r} is not accepted; give one of {', '.join(ACTIONS)}")
     h5_path = set_paths(path)[0]
     name = check_name(h5_path.stem.split(".")[0])
-    out_name = f"{name}.{obs_mode}.{control_mode}.physx_cpu"
+    out_name = f"{name}.{obs_mode}{'+target' if observe_target else ''}.{control_mode}.physx_cpu"
     out = Path(out_dir) if out_dir is not None else h5_path.parent
     with open_set(path) as (f, meta), tempfile.TemporaryDirectory() as tmp:
         kwargs = dict(meta["env_info"]["env_kwargs"])
@@ -73,6 +76,8 @@ def convert_set(
         kwargs.update(obs_mode=obs_mode, control_mode=control_mode)
         if reward_mode is not None:
             kwargs["reward_mode"] = reward_mode
+        if observe_target:
+            kwargs["observe_target"] = True
         stage = kwargs.pop("stage", "high_poly")
         source = f"{meta.get('source_desc', '')} Converted to {control_mode} actions from {h5_path.name}.".strip()
         env = recording_env(stage, tmp, "converted", meta.get("source_type", "converted"), source, **kwargs)
