@@ -39,6 +39,7 @@ from mani_skill_cataract.demos.convert import convert_set  # noqa: E402
 from mani_skill_cataract.demos.dataset import DemoTransitions  # noqa: E402
 from mani_skill_cataract.demos.files import REPO_DEMOS, DemoSetError, read_meta  # noqa: E402
 from mani_skill_cataract.evaluate.tables import AGENT_MIXES  # noqa: E402
+from mani_skill_cataract.incision import SECTOR_NAMES  # noqa: E402
 from mani_skill_cataract.surgeons.profiles import surgeon as check_surgeon  # noqa: E402
 
 
@@ -103,9 +104,17 @@ def demo_set(args: Args) -> Path:
         check_surgeon(args.surgeon)
         source = REPO_DEMOS / f"{args.surgeon}-{stage}.h5"
         obs_mode = "state" if args.obs_mode == "state" else "state_dict"
-        path = Path(args.runs_dir) / "demos" / f"{source.stem}.{obs_mode}.pd_ee_delta_pose.physx_cpu.h5"
+        told = "+target" if args.observe_target else ""
+        path = Path(args.runs_dir) / "demos" / f"{source.stem}.{obs_mode}{told}.pd_ee_delta_pose.physx_cpu.h5"
         if not path.exists():
-            convert_set(source, "pd_ee_delta_pose", path.parent, obs_mode=obs_mode, reward_mode=args.reward_mode)
+            convert_set(
+                source,
+                "pd_ee_delta_pose",
+                path.parent,
+                obs_mode=obs_mode,
+                reward_mode=args.reward_mode,
+                observe_target=args.observe_target,
+            )
     have = read_meta(path)["env_info"]["env_kwargs"].get("stage", "high_poly")
     if have != stage:
         raise DemoSetError(f"{path}: demonstrations of stage {have!r}, but {args.env_id} is {stage!r}")
@@ -113,8 +122,8 @@ def demo_set(args: Args) -> Path:
 
 
 def demo_pairs(args: Args, path: Path, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """(states, actions) of the set's successful steps, states as the policy's ``state`` input (flat state, or the
-    state extras of a pixel run)."""
+    """(states, actions) of the set's successful episodes' steps, states as the policy's ``state`` input (flat
+    state, or the state extras of a pixel run)."""
     obs_mode = "state" if args.obs_mode == "state" else "state_dict"
     data = DemoTransitions(path, obs_mode, "pd_ee_delta_pose", device=device)
     if obs_mode == "state":
@@ -149,11 +158,16 @@ class GailReward:
         self.args = args
         self.lambda_gail, self.lambda_env = mix(args)
         self.expert_states, self.expert_actions = expert_states, expert_actions
-        self.disc = Discriminator(expert_states.shape[1], expert_actions.shape[1]).to(expert_states.device)
+        # D never sees the target's one-hot (the state's last six numbers): the surgeon's states all name the
+        # surgeon's sector, the policy's the env's drawn one, which would tell them apart by the input alone.
+        self.seen = len(SECTOR_NAMES) if args.observe_target else 0
+        state_dim = expert_states.shape[1] - self.seen
+        self.disc = Discriminator(state_dim, expert_actions.shape[1]).to(expert_states.device)
         self.optimizer = torch.optim.Adam(self.disc.parameters(), lr=args.disc_learning_rate)
 
     def inputs(self, agent: ppo.Agent, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return torch.cat([agent.state_norm(states), actions.clamp(-1.0, 1.0)], 1)
+        seen = agent.state_norm(states)[:, : states.shape[1] - self.seen]
+        return torch.cat([seen, actions.clamp(-1.0, 1.0)], 1)
 
     def gail_reward(self, logits: torch.Tensor) -> torch.Tensor:
         # log D - log(1 - D) is the logit itself; -log(1 - D) = softplus(logit)

@@ -68,6 +68,8 @@ class Args:
     """run the learner on CUDA when it is available"""
     runs_dir: str = "runs"
     """folder of the run folders (TensorBoard logs, checkpoints, videos, the final evaluation)"""
+    run_dir: str | None = None
+    """the run's own folder instead of <runs_dir>/<run name> (a study's runs live at fixed places)"""
     save_model: bool = True
     """save a checkpoint at every evaluation and at the end"""
     capture_video: bool = False
@@ -785,7 +787,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             next_eval_step=args.eval_freq,
             optimizer_steps=0,
         )
-        run_dir = Path(args.runs_dir) / run_name
+        run_dir = Path(args.run_dir) if args.run_dir is not None else Path(args.runs_dir) / run_name
     run_dir.mkdir(parents=True, exist_ok=True)
     writer = SummaryWriter(str(run_dir))
     writer.add_text(
@@ -973,7 +975,8 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                     )
                 )
             bar.update(batch_size)
-            bar.set_postfix(sps=f"{sps:.0f}", stage=env_id)
+            sampled = f"{training[-1]['success_rate']:.2f}" if finished_stats else "-"  # this rollout's episodes
+            bar.set_postfix(sps=f"{sps:.0f}", stage=env_id, train_success=sampled)
 
             # ---- curriculum budget, evaluation, checkpoints
             last_stage = phase == len(stages) - 1

@@ -47,6 +47,25 @@ def test_the_discriminator_tells_the_surgeon_from_random_actions(surgeon_set):
     assert expert.mean() > 0 > noise.mean()  # the logit reward: positive like the surgeon, negative unlike
 
 
+def test_the_discriminator_never_sees_the_target_sector():
+    # With --observe-target the state ends in the target's one-hot: the surgeon's always names the surgeon's
+    # sector, the policy's the env's draw. D must judge the rest alone.
+    args = gail.Args(observe_target=True, disc_epochs=1)
+    g = torch.Generator().manual_seed(0)
+    states, actions = torch.randn(64, 10, generator=g), torch.rand(64, 6, generator=g) * 2 - 1
+    states[:, -6:] = torch.eye(6)[1]
+    model = gail.GailReward(args, states, actions)
+    agent = ppo.Agent(10, 6)
+    assert model.disc.net[0].in_features == 4 + 6
+    told_otherwise = states.clone()
+    told_otherwise[:, -6:] = torch.eye(6)[4]
+    with torch.no_grad():
+        torch.testing.assert_close(
+            model.disc(model.inputs(agent, states, actions)), model.disc(model.inputs(agent, told_otherwise, actions))
+        )
+    assert gail.GailReward(gail.Args(), states, actions).disc.net[0].in_features == 10 + 6
+
+
 @pytest.mark.parametrize(
     "agent, weights",
     [("NonAdapt", (0, 1)), ("BalancedAdapt", (0.5, 0.5)), ("HighAdapt", (0.7, 0.3)), ("PurelyAdapt", (1, 0))],

@@ -390,6 +390,7 @@ def test_target_sector_is_drawn_seeded_kept_in_state_and_observable():
     obs = env.unwrapped.get_obs()
     np.testing.assert_array_equal(env.unwrapped._get_obs_extra({})["target_sector"][0].numpy(), np.eye(6)[drawn[3]])
     assert obs.shape[-1] == make("low_poly").unwrapped.get_obs().shape[-1] + 6
+    np.testing.assert_array_equal(obs[0, -6:].numpy(), np.eye(6)[drawn[3]])  # a flat state ends in the one-hot
     state = env.unwrapped.get_state()
     other = next(s for s, t in drawn.items() if t != drawn[3])
     env.reset(seed=other)

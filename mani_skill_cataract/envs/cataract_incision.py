@@ -70,7 +70,7 @@ class CataractIncisionEnv(CataractSceneEnv):
       tissue takes before it tears.
     - ``target_sector``: one sector (index 0-5 or name), a list to draw from per episode, or None (all six);
       ``sector_layout``: ``"symmetric"`` or ``"paper"``; ``observe_target=True`` adds its one-hot (6) to
-      ``obs["extra"]["target_sector"]`` (:mod:`mani_skill_cataract.incision.sectors`).
+      ``obs["extra"]["target_sector"]``, the last six numbers of a flat state (:mod:`mani_skill_cataract.incision.sectors`).
     - ``technique_rules``: dict of :class:`~mani_skill_cataract.incision.technique.TechniqueRules` fields;
       ``reward_<term>``: the reward's constants.
 
@@ -176,8 +176,6 @@ class CataractIncisionEnv(CataractSceneEnv):
 
     def _get_obs_extra(self, info: dict):
         extra = super()._get_obs_extra(info)
-        if self.observe_target:
-            extra["target_sector"] = torch.nn.functional.one_hot(self.incision.target, len(SECTOR_NAMES)).float()
         if self.obs_mode_struct.use_state:
             # A compact summary, never the grid: voxels removed and stress per tissue, and how deep the tip is.
             t = self.tissue
@@ -186,6 +184,8 @@ class CataractIncisionEnv(CataractSceneEnv):
             extra["tip_depth_m"] = (
                 -self.tool_reading().edge_distance_m[:, :1].float()
             )  # the edge's first point: the tip
+        if self.observe_target:  # last: a flat state ends in these six numbers, which a discriminator may leave out
+            extra["target_sector"] = torch.nn.functional.one_hot(self.incision.target, len(SECTOR_NAMES)).float()
         return extra
 
     # ---------------------------------------------------------------------------------------------- task
