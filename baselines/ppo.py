@@ -592,10 +592,13 @@ class Evaluator:
         self.seed = args.seed + 1_000_000  # away from the training episodes' seeds
 
     @torch.no_grad()
-    def run(self, agent: Agent, episodes: int, video_dir: Path | None = None) -> tuple[dict, list[dict]]:
-        """(summary, outcomes) of ``episodes`` episodes per target sector; videos of each sector's first episode."""
+    def run(
+        self, agent: Agent, episodes: int, video_dir: Path | None = None, targets: list[int] | None = None
+    ) -> tuple[dict, list[dict]]:
+        """(summary, outcomes) of ``episodes`` episodes per target sector (``targets``: these sectors' indices, by
+        default all six); videos of each sector's first episode."""
         outcomes = []
-        for target in range(len(SECTOR_NAMES)):
+        for target in range(len(SECTOR_NAMES)) if targets is None else targets:
             for start in range(0, episodes, self.num_envs):
                 seeds = [self.seed + 1000 * target + start + j for j in range(self.num_envs)]
                 frames = [] if video_dir is not None and start == 0 else None

@@ -6,7 +6,8 @@ Each argument is a run folder (its ``final.pt``) or a checkpoint of ``baselines/
 A checkpoint knows its env, observations, seed and (GAIL) its agent preset and surgeon: it is evaluated for
 ``--episodes`` deterministic episodes per target sector (mean action, first terminal event, fixed seeds) and its
 episodes' incision summaries become ``results[agent][surgeon][training seed]``. A PPO run (no surgeon) counts as
-agent ``PPO`` for every surgeon of ``--surgeons``. Written into ``--out``:
+agent ``PPO`` for every surgeon of ``--surgeons``; one that observes the target sector (``--observe-target``) as
+agent ``Conditioned``, one policy told each surgeon's sector in turn (6 x ``--episodes`` episodes with that target). Written into ``--out``:
 
 - ``adssr.{md,csv,json}``, ``scr.{md,csv,json}``: the reference paper's Table II and SCR, mean +- standard error
   over training seeds, beside the paper's numbers;
@@ -67,7 +68,10 @@ def describe(ppo, path: Path, surgeons: list[str]):
     args = ppo.Args(**{k: v for k, v in saved.items() if k in ppo.Args.__dataclass_fields__})
     args.env_id = ppo.CURRICULUM[-1] if saved.get("curriculum") else saved["env_id"]  # a curriculum ends in high poly
     args.curriculum, args.capture_video = False, False
-    name, own = (saved["agent"], [saved["surgeon"]]) if "surgeon" in saved else ("PPO", surgeons)
+    if "surgeon" in saved:
+        name, own = saved["agent"], [saved["surgeon"]]
+    else:  # told the target sector, a policy is told the surgeon's: one policy for all surgeons
+        name, own = ("Conditioned" if saved.get("observe_target") else "PPO"), surgeons
     if own[0] not in SECTOR_NAMES:
         raise SystemExit(
             f"{path}: adapted to {own[0]!r}, not a one-sector surgeon {SECTOR_NAMES}: the tables are per sector"
@@ -76,11 +80,14 @@ def describe(ppo, path: Path, surgeons: list[str]):
     return name, own, int(saved["seed"]), stage, args
 
 
-def run_episodes(ppo, path: Path, args, episodes: int) -> tuple[list[dict], list[tuple[int, float]]]:
-    """The checkpoint's evaluation episodes' incision summaries, and its run's learning curve (if its report is there)."""
+def run_episodes(
+    ppo, path: Path, args, episodes: int, targets: list[int] | None = None
+) -> tuple[list[dict], list[tuple[int, float]]]:
+    """The checkpoint's evaluation episodes' incision summaries (per target sector, or ``targets`` only), and its
+    run's learning curve (if its report is there)."""
     evaluator = ppo.Evaluator(args, args.env_id, ppo.torch.device("cpu"))
     try:
-        _, outcomes = evaluator.run(ppo.load_agent(path), episodes)
+        _, outcomes = evaluator.run(ppo.load_agent(path), episodes, targets=targets)
     finally:
         evaluator.close()
     report = path.parent / "final_eval.json"
@@ -190,9 +197,15 @@ def main(
         results: dict = {}
         curves: dict = {}
         for path, name, own, seed, _, args in jobs:
-            records, curve = run_episodes(ppo, path, args, episodes)
-            for surgeon in own:
-                results.setdefault(name, {}).setdefault(surgeon, {})[seed] = records
+            if name == "Conditioned":  # told each surgeon's sector in turn, as many episodes as the others have
+                for surgeon in own:
+                    target = [check_sector(surgeon)]
+                    records, curve = run_episodes(ppo, path, args, episodes * len(SECTOR_NAMES), target)
+                    results.setdefault(name, {}).setdefault(surgeon, {})[seed] = records
+            else:
+                records, curve = run_episodes(ppo, path, args, episodes)
+                for surgeon in own:
+                    results.setdefault(name, {}).setdefault(surgeon, {})[seed] = records
             curves[f"{name} {own[0] if len(own) == 1 else 'all surgeons'} seed {seed}"] = curve
         stage = stages.pop()
         out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,287 @@
+"""The reference paper's study as one command: pre-train, adapt the four agents to surgeons, evaluate, report.
+
+    python baselines/study.py                     # the laptop budget (2 surgeons, 1 seed; see LAPTOP) on 2 CPU cores
+    python baselines/study.py --budget full       # all six one-sector surgeons, 3 seeds, longer runs (FULL)
+    python baselines/study.py --budget full --sim-backend physx_cuda --num-envs 256 --num-steps 100
+    python baselines/study.py --out runs/study    # again, after an interruption: it goes on where it stopped
+    python baselines/study.py --from-checkpoints checkpoints/study   # the report from bundled agents, no training
+
+Stages, each run in a fixed folder under ``--out``:
+
+1. ``pretrain/seed_<s>``: the general agent (``baselines/ppo.py``): high poly, told the target sector
+   (``observe_target``), warm-started by cloning every clean surgeon's demonstrations with a cloning term in the
+   loss (``--bc-demos``, ``--bc-coef``), then PPO on the technique reward. (The paper pre-trains by PPO through the
+   curriculum; here that reaches no high-poly success yet, see benchmarks/RESULTS.md.)
+2. ``adapt/<surgeon>/<agent>/seed_<s>``: GAIL (``baselines/gail.py``) from the pre-trained checkpoint, for each of the
+   paper's four reward mixes and each surgeon. The env draws its target sector as before; the discriminator never
+   sees it, so an adapted agent learns to cut where the surgeon cuts whatever it is told.
+3. ``report/``: ``python -m mani_skill_cataract.evaluate`` over the adapted runs (Table II, SCR, quality, reasons,
+   plots) and ``report/README.md``, which says the budget it was made with.
+
+A run whose ``final.pt`` is there is skipped; one with checkpoints but no ``final.pt`` (interrupted) is resumed from
+its last checkpoint (``--resume``); budgets are env steps, so a resumed run ends where an uninterrupted one would.
+The demonstration sets are converted once into ``<out>/demos``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+import tyro
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import gail  # noqa: E402
+import ppo  # noqa: E402
+
+from mani_skill_cataract.demos.convert import convert_set  # noqa: E402
+from mani_skill_cataract.demos.files import REPO_DEMOS, atomic_path  # noqa: E402
+from mani_skill_cataract.evaluate.__main__ import main as evaluate  # noqa: E402
+from mani_skill_cataract.evaluate.tables import AGENTS  # noqa: E402
+from mani_skill_cataract.incision.sectors import SECTOR_NAMES, check_sector  # noqa: E402
+from mani_skill_cataract.surgeons import SURGEONS  # noqa: E402
+
+ENV_ID = "CataractIncisionHighPoly-v1"
+REWARD = "normalized_technique_dense"
+# Clean surgeons' demonstrations (the novice's defects left out): what the general agent is cloned from.
+PRETRAIN_SETS = tuple(name for name, profile in SURGEONS.items() if profile.clean)
+
+
+@dataclass(frozen=True)
+class Budget:
+    surgeons: tuple[str, ...]
+    seeds: tuple[int, ...]
+    pretrain_steps: int
+    adapt_steps: int
+    eval_episodes: int  # per target sector and agent
+
+
+LAPTOP = Budget(surgeons=("right_2", "left_2"), seeds=(1,), pretrain_steps=40_960, adapt_steps=20_480, eval_episodes=2)
+FULL = Budget(
+    surgeons=tuple(SECTOR_NAMES), seeds=(1, 2, 3), pretrain_steps=1_000_000, adapt_steps=300_000, eval_episodes=10
+)
+BUDGETS = dict(laptop=LAPTOP, full=FULL)
+
+
+@dataclass
+class Args:
+    out: Path = Path("runs/study")
+    """folder of the study: its runs, converted demonstrations and report"""
+    budget: Literal["laptop", "full"] = "laptop"
+    """laptop: 2 surgeons, 1 seed, short runs; full: the six one-sector surgeons, 3 seeds"""
+    surgeons: tuple[str, ...] | None = None
+    """the surgeons to adapt to (one-sector surgeons: right_1 ... left_3); default: the budget's"""
+    seeds: tuple[int, ...] | None = None
+    """training seeds; default: the budget's"""
+    agents: tuple[str, ...] = AGENTS
+    """the reward mixes to adapt with (the paper's four)"""
+    pretrain_steps: int | None = None
+    """env steps of PPO after the warm start; default: the budget's"""
+    adapt_steps: int | None = None
+    """env steps of each GAIL run; default: the budget's"""
+    eval_episodes: int | None = None
+    """deterministic evaluation episodes per target sector and agent; default: the budget's"""
+    sim_backend: Literal["physx_cpu", "physx_cuda"] = "physx_cpu"
+    """physx_cpu: worker processes; physx_cuda: one batched GPU env"""
+    num_envs: int = 2
+    """parallel envs of every training run"""
+    num_steps: int = 1024
+    """env steps per env per PPO rollout"""
+    max_episode_steps: int | None = None
+    """episode limit of every run and evaluation (default: the env's, 200)"""
+    demos_dir: Path = REPO_DEMOS
+    """folder of the recorded demonstration sets (<surgeon>-high_poly.h5)"""
+    pretrain_sets: tuple[str, ...] = PRETRAIN_SETS
+    """the surgeons whose demonstrations the general agent clones (default: every clean surgeon)"""
+    bc_steps: int = 5000
+    """gradient steps of the pre-training's cloning warm start"""
+    from_checkpoints: Path | None = None
+    """no training: evaluate the agents of this study folder (pretrain/seed_<s>/final.pt,
+    adapt/<surgeon>/<agent>/seed_<s>/final.pt; the bundled ones: checkpoints/study) and report into --out"""
+
+
+def resolved(args: Args) -> Budget:
+    """The budget with ``args``' overrides, checked before anything runs."""
+    base = BUDGETS[args.budget]
+    budget = dataclasses.replace(
+        base,
+        **{f.name: getattr(args, f.name) for f in dataclasses.fields(Budget) if getattr(args, f.name) is not None},
+    )
+    for s in budget.surgeons:
+        try:
+            check_sector(s)
+        except ValueError as e:
+            raise ValueError(f"--surgeons {s!r}: one-sector surgeons only (the tables are per sector): {e}") from None
+    strangers = [name for name in args.pretrain_sets if name not in SURGEONS]
+    if strangers or not args.pretrain_sets:
+        raise ValueError(f"--pretrain-sets {strangers or '()'}: give some of {', '.join(SURGEONS)}")
+    unknown = [a for a in args.agents if a not in AGENTS]
+    if unknown:
+        raise ValueError(f"--agents {unknown} are not accepted; give some of {', '.join(AGENTS)}")
+    for name in ("pretrain_steps", "adapt_steps", "eval_episodes"):
+        if getattr(budget, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(budget, name)} is not accepted: give at least 1")
+    if not budget.seeds:
+        raise ValueError("--seeds is empty: give at least one training seed")
+    return budget
+
+
+def converted_demos(args: Args, names: list[str]) -> dict[str, str]:
+    """Each surgeon's high-poly set as the study's runs read it (state with the target's one-hot, pd_ee_delta_pose
+    actions, the technique reward), converted once into ``<out>/demos``."""
+    paths = {}
+    for name in tqdm(names, desc="demonstrations", unit="set", leave=False):
+        source = Path(args.demos_dir) / f"{name}-high_poly.h5"
+        if not source.is_file():
+            raise FileNotFoundError(f"{source}: no recorded set of surgeon {name!r} (--demos-dir {args.demos_dir})")
+        path = Path(args.out) / "demos" / f"{name}-high_poly.state+target.pd_ee_delta_pose.physx_cpu.h5"
+        if not path.exists():
+            convert_set(source, "pd_ee_delta_pose", path.parent, "state", REWARD, observe_target=True)
+        paths[name] = str(path)
+    return paths
+
+
+def common(args: Args, seed: int, run_dir: Path, steps: int) -> dict:
+    return dict(
+        seed=seed,
+        env_id=ENV_ID,
+        observe_target=True,
+        reward_mode=REWARD,
+        sim_backend=args.sim_backend,
+        num_envs=args.num_envs,
+        num_steps=args.num_steps,
+        total_timesteps=steps,
+        max_episode_steps=args.max_episode_steps,
+        eval_freq=max(steps // 4, args.num_envs * args.num_steps),
+        num_eval_episodes=1,
+        final_eval_episodes=1,  # the study's own evaluation comes after
+        run_dir=str(run_dir),
+    )
+
+
+def run_once(train, run_args, run_dir: Path) -> Path:
+    """Train unless ``run_dir`` holds the run's final.pt; go on from its last checkpoint if it stopped half-way."""
+    final = run_dir / "final.pt"
+    if final.exists():
+        return final
+    checkpoints = sorted(run_dir.glob("ckpt_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
+    if checkpoints:
+        run_args.resume, run_args.checkpoint = str(checkpoints[-1]), None
+    train(run_args)
+    return final
+
+
+def write_readme(out: Path, args: Args, budget: Budget, timings: dict[str, float]) -> Path:
+    """The study's report: what ran, at what budget, then the evaluation's tables and figures."""
+    report = out / "report"
+    parts = [
+        "# Adapting agents to surgeons: the study\n",
+        f"Made by `python baselines/study.py --budget {args.budget}`"
+        + (f" from the checkpoints in `{args.from_checkpoints}`" if args.from_checkpoints else "")
+        + f" on {platform.node()} ({platform.processor() or platform.machine()}, torch {torch.__version__}).\n",
+        f"- Budget: surgeons {', '.join(budget.surgeons)}; seeds {', '.join(map(str, budget.seeds))}; agents "
+        f"{', '.join(args.agents)}; pre-training {budget.pretrain_steps} env steps after cloning; each GAIL run "
+        f"{budget.adapt_steps} env steps; evaluation: {budget.eval_episodes} episode(s) per target sector and agent "
+        f"({args.num_envs} envs, {args.sim_backend}).",
+        "- The paper adapts to every sector's surgeon over more seeds and far longer runs"
+        + (
+            ": this budget is a small version of it, its numbers are not the paper's."
+            if args.budget == "laptop"
+            else "."
+        ),
+        "- Wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + ".\n",
+    ]
+    for name, heading in (
+        ("scr.md", None),
+        ("adssr.md", None),
+        ("reasons.md", "# How the episodes ended (counts; technique flags raised)\n"),
+        ("quality.md", "# The wounds against the surgeon's demonstrations\n"),
+    ):
+        if (report / name).exists():
+            parts += ([heading] if heading else []) + [(report / name).read_text()]
+    figures = ["adssr.png", *sorted(p.name for p in report.glob("wounds_*.png")), "learning.png"]
+    parts += [f"![{name}]({name})\n" for name in figures if (report / name).exists()]
+    path = report / "README.md"
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(parts))
+    return path
+
+
+def study(args: Args) -> Path:
+    """Run the study (or report from checkpoints); returns the report's README."""
+    budget = resolved(args)
+    out = Path(args.out)
+    timings: dict[str, float] = {}
+    root = Path(args.from_checkpoints) if args.from_checkpoints is not None else out
+    pretrained = {seed: root / "pretrain" / f"seed_{seed}" for seed in budget.seeds}
+    adapted = {
+        (s, a, seed): root / "adapt" / s / a / f"seed_{seed}"
+        for s in budget.surgeons
+        for a in args.agents
+        for seed in budget.seeds
+    }
+    runs = [*pretrained.values(), *adapted.values()]  # the pre-trained agent is told the target: "Conditioned"
+    if args.from_checkpoints is not None:
+        missing = [str(r) for r in runs if not (r / "final.pt").is_file()]
+        if missing:
+            raise FileNotFoundError(f"--from-checkpoints {root}: no final.pt in {', '.join(missing)}")
+    else:
+        started = time.perf_counter()
+        demos = converted_demos(args, list(dict.fromkeys([*args.pretrain_sets, *budget.surgeons])))
+        timings["demonstrations"] = time.perf_counter() - started
+        jobs = [("pretrain", seed, pretrained[seed]) for seed in budget.seeds] + [
+            ("adapt", key, run_dir) for key, run_dir in adapted.items()
+        ]
+        for kind, key, run_dir in tqdm(jobs, desc="study", unit="run"):
+            started = time.perf_counter()
+            if kind == "pretrain":
+                run_args = ppo.Args(
+                    exp_name="pretrain",
+                    bc_demos=tuple(demos[name] for name in args.pretrain_sets),
+                    bc_steps=args.bc_steps,
+                    bc_log_std=-3.0,
+                    bc_coef=0.5,
+                    **common(args, key, run_dir, budget.pretrain_steps),
+                )
+                run_once(ppo.train, run_args, run_dir)
+            else:
+                surgeon, agent, seed = key
+                run_args = gail.Args(
+                    exp_name=f"{agent}_{surgeon}",
+                    surgeon=surgeon,
+                    agent=agent,
+                    demos=demos[surgeon],
+                    checkpoint=str(pretrained[seed] / "final.pt"),
+                    **common(args, seed, run_dir, budget.adapt_steps),
+                )
+                run_once(gail.train, run_args, run_dir)
+            timings[kind] = timings.get(kind, 0.0) + time.perf_counter() - started
+    started = time.perf_counter()
+    evaluate(
+        runs=runs,
+        episodes=budget.eval_episodes,
+        surgeons=list(budget.surgeons),
+        out=out / "report",
+    )
+    timings["evaluation"] = time.perf_counter() - started
+    readme = write_readme(out, args, budget, timings)
+    with atomic_path(out / "report" / "study.json") as tmp:
+        tmp.write_text(json.dumps(dict(args=str(args), budget=dataclasses.asdict(budget), timings=timings), indent=2))
+    print(f"wrote {readme}")
+    return readme
+
+
+def main(argv: list[str] | None = None) -> Path:
+    return study(tyro.cli(Args, args=argv))
+
+
+if __name__ == "__main__":
+    main()

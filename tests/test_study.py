@@ -1,0 +1,100 @@
+"""baselines/study.py: the whole study at a tiny budget writes its report, goes on after an interruption, reports
+from checkpoints without training, and refuses bad input before anything runs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+BASELINES = Path(__file__).resolve().parents[1] / "baselines"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, BASELINES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+study = _load("study")
+
+
+def tiny(out: Path, demos_dir: Path, **overrides) -> "study.Args":
+    return study.Args(
+        **dict(
+            out=out,
+            demos_dir=demos_dir,
+            pretrain_sets=("right_2",),
+            surgeons=("right_2",),
+            agents=("NonAdapt", "PurelyAdapt"),
+            pretrain_steps=32,
+            adapt_steps=32,
+            eval_episodes=1,
+            num_envs=1,
+            num_steps=32,
+            max_episode_steps=16,
+            bc_steps=20,
+        )
+        | overrides
+    )
+
+
+def test_a_tiny_study_reports_resumes_and_reports_from_checkpoints(surgeon_set, tmp_path):
+    demos_dir = Path(surgeon_set).parent  # the recorded right_2-high_poly.h5
+    out = tmp_path / "study"
+    readme = study.study(tiny(out, demos_dir))
+    report = out / "report"
+    for name in ("adssr.md", "adssr.csv", "adssr.json", "scr.md", "scr.csv", "scr.json", "reasons.md"):
+        assert (report / name).is_file(), name
+    assert (report / "adssr.png").is_file() and (report / "wounds_right_2.png").is_file()
+    text = readme.read_text()
+    assert "Surgery Completion Rate" in text and "surgeons right_2" in text and "![adssr.png](adssr.png)" in text
+    results = json.loads((report / "episodes.json").read_text())["results"]
+    assert set(results) == {"Conditioned", "NonAdapt", "PurelyAdapt"}
+    # the conditioned agent is told the surgeon's sector: its episodes all have that target
+    assert {r["target_sector"] for r in results["Conditioned"]["right_2"]["1"]} == {1}
+    assert len(results["NonAdapt"]["right_2"]["1"]) == 6  # one per target sector
+
+    # An interruption: the last adaptation lost its final checkpoint but kept an earlier one.
+    kept = out / "adapt" / "right_2" / "NonAdapt" / "seed_1" / "final.pt"
+    interrupted = out / "adapt" / "right_2" / "PurelyAdapt" / "seed_1"
+    assert sorted(p.name for p in interrupted.glob("ckpt_*.pt")) == ["ckpt_32.pt"]
+    (interrupted / "final.pt").unlink()
+    before = kept.stat().st_mtime_ns
+    study.study(tiny(out, demos_dir))
+    assert kept.stat().st_mtime_ns == before  # done runs are not trained again
+    assert (interrupted / "final.pt").is_file()
+    resumed = json.loads((interrupted / "final_eval.json").read_text())
+    assert resumed["global_step"] == 32  # resumed at its checkpoint's step, not from scratch
+
+    again = tmp_path / "from_checkpoints"
+    study.study(tiny(again, tmp_path / "nowhere", from_checkpoints=out))
+    assert (again / "report" / "README.md").is_file() and not (again / "demos").exists()
+
+
+@pytest.mark.parametrize(
+    "overrides, error, match",
+    [
+        (dict(surgeons=("novice",)), ValueError, "--surgeons 'novice': one-sector surgeons only"),
+        (dict(agents=("Adaptive",)), ValueError, r"--agents \['Adaptive'\] are not accepted; give some of NonAdapt"),
+        (dict(pretrain_sets=("nobody",)), ValueError, r"--pretrain-sets \['nobody'\]: give some of"),
+        (dict(adapt_steps=0), ValueError, "--adapt-steps 0 is not accepted: give at least 1"),
+        (dict(seeds=()), ValueError, "--seeds is empty"),
+    ],
+)
+def test_bad_studies_are_refused_before_anything_runs(tmp_path, overrides, error, match):
+    with pytest.raises(error, match=match):
+        study.study(tiny(tmp_path / "study", tmp_path, **overrides))
+    assert not (tmp_path / "study").exists()
+
+
+def test_missing_demonstrations_or_checkpoints_are_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="right_2-high_poly.h5: no recorded set of surgeon 'right_2'"):
+        study.study(tiny(tmp_path / "study", tmp_path))
+    with pytest.raises(FileNotFoundError, match="--from-checkpoints .*: no final.pt in .*pretrain/seed_1"):
+        study.study(tiny(tmp_path / "again", tmp_path, from_checkpoints=tmp_path / "study"))
