@@ -152,6 +152,8 @@ class Args:
     critic on their discounted returns"""
     bc_steps: int = 3000
     """gradient steps (minibatches of 256) of the warm start"""
+    bc_learning_rate: float | None = None
+    """Adam's learning rate of the warm start (default: --learning-rate)"""
     bc_log_std: float = -1.0
     """log standard deviation of the policy after the warm start: PPO explores this close to the cloned actions"""
     bc_coef: float = 0.0
@@ -465,7 +467,8 @@ def behaviour_clone(agent: Agent, args: Args, demos: Demos) -> dict[str, float]:
     untrained critic), then the log-std set to ``args.bc_log_std``. Returns the last losses."""
     agent.state_norm.update(demos.obs)
     optimizer = torch.optim.Adam(
-        list(agent.actor_mean.parameters()) + list(agent.critic.parameters()), lr=args.learning_rate
+        list(agent.actor_mean.parameters()) + list(agent.critic.parameters()),
+        lr=args.bc_learning_rate if args.bc_learning_rate is not None else args.learning_rate,
     )
     for _ in tqdm(range(args.bc_steps), desc="behaviour cloning", unit="step", leave=False):
         obs, actions, returns = demos.sample(256)

@@ -27,10 +27,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import platform
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -64,7 +67,7 @@ class Budget:
     eval_episodes: int  # per target sector and agent
 
 
-LAPTOP = Budget(surgeons=("right_2", "left_2"), seeds=(1,), pretrain_steps=40_960, adapt_steps=20_480, eval_episodes=2)
+LAPTOP = Budget(surgeons=("right_2", "left_2"), seeds=(1,), pretrain_steps=20_480, adapt_steps=20_480, eval_episodes=2)
 FULL = Budget(
     surgeons=tuple(SECTOR_NAMES), seeds=(1, 2, 3), pretrain_steps=1_000_000, adapt_steps=300_000, eval_episodes=10
 )
@@ -101,8 +104,10 @@ class Args:
     """folder of the recorded demonstration sets (<surgeon>-high_poly.h5)"""
     pretrain_sets: tuple[str, ...] = PRETRAIN_SETS
     """the surgeons whose demonstrations the general agent clones (default: every clean surgeon)"""
-    bc_steps: int = 5000
-    """gradient steps of the pre-training's cloning warm start"""
+    bc_steps: int = 12_000
+    """gradient steps of the pre-training's cloning warm start (learning rate 1e-3)"""
+    gail_reward: Literal["logit", "positive"] = "logit"
+    """the GAIL reward's form (baselines/gail.py --gail-reward)"""
     from_checkpoints: Path | None = None
     """no training: evaluate the agents of this study folder (pretrain/seed_<s>/final.pt,
     adapt/<surgeon>/<agent>/seed_<s>/final.pt; the bundled ones: checkpoints/study) and report into --out"""
@@ -136,16 +141,22 @@ def resolved(args: Args) -> Budget:
 
 def converted_demos(args: Args, names: list[str]) -> dict[str, str]:
     """Each surgeon's high-poly set as the study's runs read it (state with the target's one-hot, pd_ee_delta_pose
-    actions, the technique reward), converted once into ``<out>/demos``."""
-    paths = {}
-    for name in tqdm(names, desc="demonstrations", unit="set", leave=False):
+    actions, the technique reward), converted once into ``<out>/demos``, ``--num-envs`` sets at a time (CPU)."""
+    paths, todo = {}, []
+    for name in names:
         source = Path(args.demos_dir) / f"{name}-high_poly.h5"
         if not source.is_file():
             raise FileNotFoundError(f"{source}: no recorded set of surgeon {name!r} (--demos-dir {args.demos_dir})")
         path = Path(args.out) / "demos" / f"{name}-high_poly.state+target.pd_ee_delta_pose.physx_cpu.h5"
-        if not path.exists():
-            convert_set(source, "pd_ee_delta_pose", path.parent, "state", REWARD, observe_target=True)
         paths[name] = str(path)
+        if not path.exists():
+            todo.append(source)
+    if todo:
+        convert = partial(convert_set, control_mode="pd_ee_delta_pose", out_dir=Path(args.out) / "demos")
+        convert = partial(convert, obs_mode="state", reward_mode=REWARD, observe_target=True)
+        context = multiprocessing.get_context("forkserver")
+        with ProcessPoolExecutor(min(args.num_envs, len(todo)), mp_context=context) as pool:
+            list(tqdm(pool.map(convert, todo), total=len(todo), desc="demonstrations", unit="set"))
     return paths
 
 
@@ -188,7 +199,7 @@ def write_readme(out: Path, args: Args, budget: Budget, timings: dict[str, float
         + (f" from the checkpoints in `{args.from_checkpoints}`" if args.from_checkpoints else "")
         + f" on {platform.node()} ({platform.processor() or platform.machine()}, torch {torch.__version__}).\n",
         f"- Budget: surgeons {', '.join(budget.surgeons)}; seeds {', '.join(map(str, budget.seeds))}; agents "
-        f"{', '.join(args.agents)}; pre-training {budget.pretrain_steps} env steps after cloning; each GAIL run "
+        f"{', '.join(args.agents)} (GAIL reward {args.gail_reward}); pre-training {budget.pretrain_steps} env steps after cloning; each GAIL run "
         f"{budget.adapt_steps} env steps; evaluation: {budget.eval_episodes} episode(s) per target sector and agent "
         f"({args.num_envs} envs, {args.sim_backend}).",
         "- The paper adapts to every sector's surgeon over more seeds and far longer runs"
@@ -247,8 +258,9 @@ def study(args: Args) -> Path:
                     exp_name="pretrain",
                     bc_demos=tuple(demos[name] for name in args.pretrain_sets),
                     bc_steps=args.bc_steps,
-                    bc_log_std=-3.0,
-                    bc_coef=0.5,
+                    bc_learning_rate=1e-3,
+                    bc_log_std=-3.0,  # 10 um a step: the cornea tears under the default's 0.2 mm
+                    bc_coef=1.0,
                     **common(args, key, run_dir, budget.pretrain_steps),
                 )
                 run_once(ppo.train, run_args, run_dir)
@@ -258,6 +270,7 @@ def study(args: Args) -> Path:
                     exp_name=f"{agent}_{surgeon}",
                     surgeon=surgeon,
                     agent=agent,
+                    gail_reward=args.gail_reward,
                     demos=demos[surgeon],
                     checkpoint=str(pretrained[seed] / "final.pt"),
                     **common(args, seed, run_dir, budget.adapt_steps),
