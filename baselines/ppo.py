@@ -162,6 +162,10 @@ class Args:
     (Rajeswaran et al. 2018) does; 0: the demonstrations only warm-start"""
     bc_coef_decay: float = 1.0
     """the cloning term's weight is multiplied by this after every PPO iteration (DAPG decays it)"""
+    freeze_state_norm: bool | None = None
+    """keep the state statistics the policy starts with; default: kept after a warm start (--bc-demos) or from a
+    --checkpoint, whose policy was fitted to them (a precise incision moves a tenth of a millimetre: the rollouts'
+    statistics would shift its inputs that much), updated from every rollout otherwise"""
     checkpoint: str | None = None
     """fine-tune from the policy of this checkpoint (weights and observation statistics; a fresh optimizer)"""
     resume: str | None = None
@@ -800,6 +804,9 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
     )
 
+    frozen_norm = (
+        args.freeze_state_norm if args.freeze_state_norm is not None else bool(args.bc_demos or args.checkpoint)
+    )
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     start_step = progress["global_step"]
@@ -838,6 +845,15 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 tqdm.write(f"behaviour cloning on {bc['transitions']} transitions: action MSE {bc['bc_loss']:.4f}")
                 for key, value in bc.items():
                     writer.add_scalar(f"bc/{key}", value, 0)
+                # What the clone alone does (step 0), so that a run shows what PPO adds to it.
+                summary, _ = evaluator.run(agent, args.num_eval_episodes)
+                evaluations.append(
+                    dict(step=0, env_id=env_id, elapsed_s=time.perf_counter() - started, summary=summary)
+                )
+                log_summary(writer, "eval", summary, 0)
+                tqdm.write(
+                    f"cloned policy: eval success {summary['success_rate']:.2f}, fail {summary['fail_rate']:.2f}"
+                )
             buffers = {
                 k: torch.zeros((args.num_steps,) + v.shape, dtype=v.dtype, device=device) for k, v in next_obs.items()
             }
@@ -934,11 +950,16 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                     nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                     optimizer.step()
                     progress["optimizer_steps"] += 1
+                    # Checked each minibatch, as stable-baselines3 does (CleanRL and ManiSkill: each epoch): with
+                    # the small std of a clone one epoch moved the policy to an approximate KL of 10.
+                    if args.target_kl is not None and approx_kl > args.target_kl:
+                        break
                 if args.target_kl is not None and approx_kl > args.target_kl:
                     break
             # The state statistics change only between iterations: the rollout's log-probs and the update above
             # saw the same standardisation, so the first epoch's ratios start at exactly 1.
-            agent.state_norm.update(buffers["state"])
+            if not frozen_norm:
+                agent.state_norm.update(buffers["state"])
             train_time += time.perf_counter() - tick
 
             # ---- logging

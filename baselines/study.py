@@ -5,6 +5,7 @@
     python baselines/study.py --budget full --sim-backend physx_cuda --num-envs 256 --num-steps 100
     python baselines/study.py --out runs/study    # again, after an interruption: it goes on where it stopped
     python baselines/study.py --from-checkpoints checkpoints/study   # the report from bundled agents, no training
+    python baselines/study.py --bundle checkpoints/study             # (re)make the bundled agents from a study
 
 Stages, each run in a fixed folder under ``--out``:
 
@@ -53,6 +54,9 @@ from mani_skill_cataract.incision.sectors import SECTOR_NAMES, check_sector  # n
 from mani_skill_cataract.surgeons import SURGEONS  # noqa: E402
 
 ENV_ID = "CataractIncisionHighPoly-v1"
+# PPO's step size on a clone: at ppo.py's 3e-4 its training success fell from 0.14-0.25 to 0 within 2-3 rollouts,
+# at 5e-5 it held (benchmarks/RESULTS.md).
+FINE_TUNE_LR = 5e-5
 REWARD = "normalized_technique_dense"
 # Clean surgeons' demonstrations (the novice's defects left out): what the general agent is cloned from.
 PRETRAIN_SETS = tuple(name for name, profile in SURGEONS.items() if profile.clean)
@@ -108,6 +112,9 @@ class Args:
     """gradient steps of the pre-training's cloning warm start (learning rate 1e-3)"""
     gail_reward: Literal["logit", "positive"] = "logit"
     """the GAIL reward's form (baselines/gail.py --gail-reward)"""
+    bundle: Path | None = None
+    """after the study, write its agents' policies (no optimizer or discriminator) and final evaluations into this
+    folder in the study's layout, for --from-checkpoints (the repository's: checkpoints/study)"""
     from_checkpoints: Path | None = None
     """no training: evaluate the agents of this study folder (pretrain/seed_<s>/final.pt,
     adapt/<surgeon>/<agent>/seed_<s>/final.pt; the bundled ones: checkpoints/study) and report into --out"""
@@ -170,6 +177,7 @@ def common(args: Args, seed: int, run_dir: Path, steps: int) -> dict:
         num_envs=args.num_envs,
         num_steps=args.num_steps,
         total_timesteps=steps,
+        learning_rate=FINE_TUNE_LR,
         max_episode_steps=args.max_episode_steps,
         eval_freq=max(steps // 4, args.num_envs * args.num_steps),
         num_eval_episodes=1,
@@ -188,6 +196,19 @@ def run_once(train, run_args, run_dir: Path) -> Path:
         run_args.resume, run_args.checkpoint = str(checkpoints[-1]), None
     train(run_args)
     return final
+
+
+def bundle(runs: list[Path], root: Path, dest: Path) -> None:
+    """Small copies of ``runs`` (under ``root``) into ``dest``: what evaluation needs of a checkpoint (the policy,
+    its configuration, the run's flags and progress) and the run's final_eval.json (its learning curve)."""
+    for run in runs:
+        target = dest / run.relative_to(root)
+        target.mkdir(parents=True, exist_ok=True)
+        saved = ppo.load_checkpoint(run / "final.pt")
+        with atomic_path(target / "final.pt") as tmp:
+            torch.save({k: saved[k] for k in ("agent", "agent_config", "args", "progress")}, tmp)
+        with atomic_path(target / "final_eval.json") as tmp:
+            tmp.write_text((run / "final_eval.json").read_text())
 
 
 def write_readme(out: Path, args: Args, budget: Budget, timings: dict[str, float]) -> Path:
@@ -286,6 +307,8 @@ def study(args: Args) -> Path:
     )
     timings["evaluation"] = time.perf_counter() - started
     readme = write_readme(out, args, budget, timings)
+    if args.bundle is not None:
+        bundle(runs, root, Path(args.bundle))
     with atomic_path(out / "report" / "study.json") as tmp:
         tmp.write_text(json.dumps(dict(args=str(args), budget=dataclasses.asdict(budget), timings=timings), indent=2))
     print(f"wrote {readme}")

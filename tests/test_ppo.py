@@ -296,6 +296,8 @@ def test_a_warm_started_run_trains_on(surgeon_set, tmp_path):
     result = ppo.train(args)
     assert_finite_losses(result)
     assert_round_trip(result)
+    assert [e["step"] for e in result.evaluations] == [0, 32]  # the clone alone, then after PPO
+    assert result.evaluations[0]["summary"]["episodes"] == 6
 
 
 def test_the_cloning_term_keeps_ppo_near_the_demonstrations(surgeon_set, tmp_path):

@@ -72,9 +72,15 @@ def test_a_tiny_study_reports_resumes_and_reports_from_checkpoints(surgeon_set, 
     resumed = json.loads((interrupted / "final_eval.json").read_text())
     assert resumed["global_step"] == 32  # resumed at its checkpoint's step, not from scratch
 
+    bundled = tmp_path / "bundled"
+    study.study(tiny(out, demos_dir, bundle=bundled))  # nothing left to train: evaluates, then bundles
+    small = bundled / "adapt" / "right_2" / "PurelyAdapt" / "seed_1" / "final.pt"
+    assert small.stat().st_size < 0.5 * (interrupted / "final.pt").stat().st_size  # no optimizer, no discriminator
     again = tmp_path / "from_checkpoints"
-    study.study(tiny(again, tmp_path / "nowhere", from_checkpoints=out))
+    study.study(tiny(again, tmp_path / "nowhere", from_checkpoints=bundled))
     assert (again / "report" / "README.md").is_file() and not (again / "demos").exists()
+    records = json.loads((again / "report" / "episodes.json").read_text())["results"]
+    assert records == json.loads((report / "episodes.json").read_text())["results"]  # the same agents, same seeds
 
 
 @pytest.mark.parametrize(
