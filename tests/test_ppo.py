@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -197,6 +198,14 @@ def test_state_run_on_two_workers(state_run):
     assert list(result.run_dir.glob("events.out.tfevents.*"))
 
 
+def test_the_kl_target_stops_an_epoch_after_the_minibatch_that_passes_it(tmp_path):
+    # The first minibatch starts at ratio 1 (KL 0); the second, after one Adam step, is past any positive target:
+    # its step is the last. Checked only after each epoch, all four minibatches of the first epoch would run.
+    args = tiny(tmp_path, num_minibatches=4, target_kl=1e-12, total_timesteps=32, eval_freq=10**6, save_model=False)
+    result = ppo.train(args)
+    assert result.optimizer_steps == 2 == adam_step(result.optimizer)
+
+
 def test_pixels_at_tiny_sensors(runs):
     argv = ["--obs-mode", "rgb", "--sensor-size", "16", "--runs-dir", str(runs / "rgb"), "--target-kl", "None"]
     argv += ["--capture-video"]
@@ -225,9 +234,12 @@ def test_fine_tuning_starts_from_the_checkpoints_policy(state_run, runs):
     for key, value in ckpt["agent"].items():
         if key in params:
             assert torch.equal(params[key].detach(), value), key
-    # The state statistics came along too, and went on from there.
-    assert float(result.agent.state_norm.count) == pytest.approx(float(ckpt["agent"]["state_norm.count"]) + 64)
+    # The state statistics came along too, and stay (the policy was fitted to them) unless asked to go on.
+    count = float(ckpt["agent"]["state_norm.count"])
+    assert float(result.agent.state_norm.count) == pytest.approx(count)
     assert_finite_losses(result)
+    on = ppo.train(dataclasses.replace(args, run_dir=str(runs / "finetune_on"), freeze_state_norm=False))
+    assert float(on.agent.state_norm.count) == pytest.approx(count + 64)
 
 
 @pytest.fixture(scope="module")
@@ -298,6 +310,11 @@ def test_a_warm_started_run_trains_on(surgeon_set, tmp_path):
     assert_round_trip(result)
     assert [e["step"] for e in result.evaluations] == [0, 32]  # the clone alone, then after PPO
     assert result.evaluations[0]["summary"]["episodes"] == 6
+    # the state statistics stay the demonstrations' (the clone was fitted to them): the rollout did not move them
+    demos = DemoTransitions(surgeon_set, "state", "pd_ee_delta_pose")
+    assert float(result.agent.state_norm.count) == pytest.approx(len(demos), abs=1e-3)
+    unfrozen = ppo.train(dataclasses.replace(args, freeze_state_norm=False, runs_dir=str(tmp_path / "unfrozen")))
+    assert float(unfrozen.agent.state_norm.count) == pytest.approx(len(demos) + 32, abs=1e-3)
 
 
 def test_the_cloning_term_keeps_ppo_near_the_demonstrations(surgeon_set, tmp_path):

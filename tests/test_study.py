@@ -3,25 +3,14 @@ from checkpoints without training, and refuses bad input before anything runs.""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
 
-BASELINES = Path(__file__).resolve().parents[1] / "baselines"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, BASELINES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
-
-
-study = _load("study")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "baselines"))
+import study  # noqa: E402
 
 
 def tiny(out: Path, demos_dir: Path, **overrides) -> "study.Args":
@@ -104,3 +93,26 @@ def test_missing_demonstrations_or_checkpoints_are_named(tmp_path):
         study.study(tiny(tmp_path / "study", tmp_path))
     with pytest.raises(FileNotFoundError, match="--from-checkpoints .*: no final.pt in .*pretrain/seed_1"):
         study.study(tiny(tmp_path / "again", tmp_path, from_checkpoints=tmp_path / "study"))
+
+
+def test_the_bundled_agents_fit_todays_task():
+    # checkpoints/study (python baselines/study.py --bundle checkpoints/study): every agent of the laptop budget,
+    # loadable, of the env's current state size; a change to the observation must remake them.
+    import gymnasium as gym
+
+    from mani_skill_cataract.evaluate.__main__ import describe
+
+    root = Path(__file__).resolve().parents[1] / "checkpoints" / "study"
+    ppo = study.ppo
+    runs = [root / "pretrain" / "seed_1"] + [
+        root / "adapt" / s / a / "seed_1" for s in study.LAPTOP.surgeons for a in study.AGENTS
+    ]
+    env = gym.make(ppo.qualified(study.ENV_ID), **ppo.env_kwargs(ppo.Args(observe_target=True)))
+    state_dim = env.reset(seed=0)[0].shape[-1]
+    env.close()
+    for run in runs:
+        name, own, seed, stage, _ = describe(ppo, run / "final.pt", list(study.LAPTOP.surgeons))
+        assert stage == "high_poly" and seed == 1
+        assert name == ("Conditioned" if "pretrain" in run.parts else run.parts[-2])
+        agent = ppo.load_agent(run / "final.pt")
+        assert agent.config["state_dim"] == state_dim and agent.config["action_dim"] == 6
