@@ -164,8 +164,7 @@ class Args:
     """the cloning term's weight is multiplied by this after every PPO iteration (DAPG decays it)"""
     freeze_state_norm: bool | None = None
     """keep the state statistics the policy starts with; default: kept after a warm start (--bc-demos) or from a
-    --checkpoint, whose policy was fitted to them (a precise incision moves a tenth of a millimetre: the rollouts'
-    statistics would shift its inputs that much), updated from every rollout otherwise"""
+    --checkpoint, whose policy was fitted to them, updated from every rollout otherwise"""
     checkpoint: str | None = None
     """fine-tune from the policy of this checkpoint (weights and observation statistics; a fresh optimizer)"""
     resume: str | None = None

@@ -11,13 +11,13 @@ Stages, each run in a fixed folder under ``--out``:
 
 1. ``pretrain/seed_<s>``: the general agent (``baselines/ppo.py``): high poly, told the target sector
    (``observe_target``), warm-started by cloning every clean surgeon's demonstrations with a cloning term in the
-   loss (``--bc-demos``, ``--bc-coef``), then PPO on the technique reward. (The paper pre-trains by PPO through the
+   loss (``--bc-demos``, ``--bc-coef``), then PPO on the technique reward at learning rate 5e-5. (The paper pre-trains by PPO through the
    curriculum; here that reaches no high-poly success yet, see benchmarks/RESULTS.md.)
 2. ``adapt/<surgeon>/<agent>/seed_<s>``: GAIL (``baselines/gail.py``) from the pre-trained checkpoint, for each of the
    paper's four reward mixes and each surgeon. The env draws its target sector as before; the discriminator never
-   sees it, so an adapted agent learns to cut where the surgeon cuts whatever it is told.
-3. ``report/``: ``python -m mani_skill_cataract.evaluate`` over the adapted runs (Table II, SCR, quality, reasons,
-   plots) and ``report/README.md``, which says the budget it was made with.
+   sees it, so adapting means cutting where the surgeon cuts, whatever the input says.
+3. ``report/``: ``python -m mani_skill_cataract.evaluate`` over the pre-trained (as ``Conditioned``) and adapted
+   runs (Table II, SCR, quality, reasons, plots) and ``report/README.md``, which says the budget it was made with.
 
 A run whose ``final.pt`` is there is skipped; one with checkpoints but no ``final.pt`` (interrupted) is resumed from
 its last checkpoint (``--resume``); budgets are env steps, so a resumed run ends where an uninterrupted one would.
