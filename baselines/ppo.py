@@ -795,6 +795,10 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             phase_start_step=0,
             next_eval_step=args.eval_freq,
             optimizer_steps=0,
+            # decided once per run, so that a resumed run (no --checkpoint then) keeps it
+            frozen_norm=(
+                args.freeze_state_norm if args.freeze_state_norm is not None else bool(args.bc_demos or args.checkpoint)
+            ),
         )
         run_dir = Path(args.run_dir) if args.run_dir is not None else Path(args.runs_dir) / run_name
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -803,9 +807,6 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
     )
 
-    frozen_norm = (
-        args.freeze_state_norm if args.freeze_state_norm is not None else bool(args.bc_demos or args.checkpoint)
-    )
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     start_step = progress["global_step"]
@@ -815,6 +816,12 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
     started = time.perf_counter()
     deadline = started + 60 * args.max_train_minutes if args.max_train_minutes is not None else math.inf
     bar = tqdm(total=args.total_timesteps, initial=start_step, unit="step", dynamic_ncols=True)
+
+    def record_evaluation(step: int, env_id: str, summary: dict) -> dict:
+        evaluations.append(dict(step=step, env_id=env_id, elapsed_s=time.perf_counter() - started, summary=summary))
+        log_summary(writer, "eval", summary, step)
+        tqdm.write(f"step {step} {env_id}: eval success {summary['success_rate']:.2f}, fail {summary['fail_rate']:.2f}")
+        return summary
 
     while True:
         phase = progress["phase"]
@@ -844,15 +851,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 tqdm.write(f"behaviour cloning on {bc['transitions']} transitions: action MSE {bc['bc_loss']:.4f}")
                 for key, value in bc.items():
                     writer.add_scalar(f"bc/{key}", value, 0)
-                # What the clone alone does (step 0), so that a run shows what PPO adds to it.
-                summary, _ = evaluator.run(agent, args.num_eval_episodes)
-                evaluations.append(
-                    dict(step=0, env_id=env_id, elapsed_s=time.perf_counter() - started, summary=summary)
-                )
-                log_summary(writer, "eval", summary, 0)
-                tqdm.write(
-                    f"cloned policy: eval success {summary['success_rate']:.2f}, fail {summary['fail_rate']:.2f}"
-                )
+                record_evaluation(0, env_id, evaluator.run(agent, args.num_eval_episodes)[0])  # the clone alone
             buffers = {
                 k: torch.zeros((args.num_steps,) + v.shape, dtype=v.dtype, device=device) for k, v in next_obs.items()
             }
@@ -957,7 +956,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                     break
             # The state statistics change only between iterations: the rollout's log-probs and the update above
             # saw the same standardisation, so the first epoch's ratios start at exactly 1.
-            if not frozen_norm:
+            if not progress.get("frozen_norm", False):
                 agent.state_norm.update(buffers["state"])
             train_time += time.perf_counter() - tick
 
@@ -1011,12 +1010,9 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             if step_now >= progress["next_eval_step"]:
                 progress["next_eval_step"] = step_now + args.eval_freq
                 video_dir = run_dir / "videos" / f"step_{step_now}" if args.capture_video else None
-                summary, _ = evaluator.run(agent, args.num_eval_episodes, video_dir)
-                evaluations.append(
-                    dict(step=step_now, env_id=env_id, elapsed_s=time.perf_counter() - started, summary=summary)
+                summary = record_evaluation(
+                    step_now, env_id, evaluator.run(agent, args.num_eval_episodes, video_dir)[0]
                 )
-                log_summary(writer, "eval", summary, step_now)
-                tqdm.write(f"step {step_now} {env_id}: eval success {summary['success_rate']:.2f}")
                 if not last_stage and summary["success_rate"] >= args.curriculum_threshold:
                     switch = True
                 if switch:

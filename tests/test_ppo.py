@@ -240,6 +240,9 @@ def test_fine_tuning_starts_from_the_checkpoints_policy(state_run, runs):
     assert_finite_losses(result)
     on = ppo.train(dataclasses.replace(args, run_dir=str(runs / "finetune_on"), freeze_state_norm=False))
     assert float(on.agent.state_norm.count) == pytest.approx(count + 64)
+    # Resumed without --checkpoint (as baselines/study.py resumes), the run keeps its frozen statistics.
+    again = dataclasses.replace(args, checkpoint=None, resume=str(result.run_dir / "ckpt_32.pt"), total_timesteps=96)
+    assert float(ppo.train(again).agent.state_norm.count) == pytest.approx(count)
 
 
 @pytest.fixture(scope="module")
