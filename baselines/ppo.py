@@ -45,8 +45,9 @@ from tqdm import tqdm
 
 from mani_skill_cataract.agents.keratome import CONTROL_MODES
 from mani_skill_cataract.demos.dataset import DemoTransitions
-from mani_skill_cataract.demos.files import DemoSetError, atomic_path, write_json
+from mani_skill_cataract.demos.files import DemoSetError, atomic_path, read_meta, write_json
 from mani_skill_cataract.demos.record import SUMMARY_KEYS
+from mani_skill_cataract.demos.starts import DemoStarts, check_fraction
 from mani_skill_cataract.incision import SECTOR_NAMES
 
 PLUGIN = "mani_skill_cataract"
@@ -162,6 +163,13 @@ class Args:
     (Rajeswaran et al. 2018) does; 0: the demonstrations only warm-start"""
     bc_coef_decay: float = 1.0
     """the cloning term's weight is multiplied by this after every PPO iteration (DAPG decays it)"""
+    demo_starts: tuple[str, ...] = ()
+    """start --demo-start-fraction of the training episodes from states drawn along these demonstration sets'
+    successful episodes (recorded sets with env states, e.g. demos/right_2-high_poly.h5; reference state
+    initialisation): every phase of the incision is met from the first rollout on. With --curriculum, in the stage
+    the sets were recorded in. Evaluations start from the env's own resets only"""
+    demo_start_fraction: float = 0.5
+    """share of the training episodes that start from a demonstration state with --demo-starts"""
     freeze_state_norm: bool | None = None
     """keep the state statistics the policy starts with; default: kept after a warm start (--bc-demos) or from a
     --checkpoint, whose policy was fitted to them, updated from every rollout otherwise"""
@@ -219,13 +227,30 @@ def env_kwargs(args: Args, *, video: bool = False) -> dict:
     return kwargs
 
 
-def _cpu_env_fn(env_id: str, kwargs: dict):
+def _cpu_env_fn(env_id: str, kwargs: dict, demo_starts: tuple[str, ...], fraction: float):
     # A closure, pickled by value (cloudpickle) into the worker: it needs only gymnasium, ManiSkill and the plugin.
     def make():
         torch.set_num_threads(1)  # one core per worker; the env's tensors are tiny
-        return CPUGymWrapper(gym.make(env_id, **kwargs))
+        return CPUGymWrapper(with_demo_starts(gym.make(env_id, **kwargs), demo_starts, fraction))
 
     return make
+
+
+def with_demo_starts(env: gym.Env, sets: tuple[str, ...], fraction: float) -> gym.Env:
+    return DemoStarts(env, sets, fraction) if sets else env
+
+
+def env_stage(env_id: str) -> str:
+    """The stage an env id registers (CataractIncision-v1: its default, high poly)."""
+    return gym.spec(env_id.split(":")[-1]).kwargs.get("stage", "high_poly")  # the plugin is imported here
+
+
+def stage_demo_starts(args: Args, env_id: str) -> tuple[str, ...]:
+    """The --demo-starts sets recorded in ``env_id``'s stage (with --curriculum, the other stage gets none)."""
+    stage = env_stage(env_id)
+    return tuple(
+        s for s in args.demo_starts if read_meta(s)["env_info"]["env_kwargs"].get("stage", "high_poly") == stage
+    )
 
 
 @dataclass
@@ -250,11 +275,15 @@ class TrainEnvs:
         self.args, self.device, self.num_envs = args, device, args.num_envs
         kwargs = env_kwargs(args)
         self.gpu = args.sim_backend == "physx_cuda"
+        starts = stage_demo_starts(args, env_id)
         if self.gpu:
             env = gym.make(qualified(env_id), num_envs=args.num_envs, **kwargs)
+            env = with_demo_starts(env, starts, args.demo_start_fraction)
             self.envs = ManiSkillVectorEnv(env, args.num_envs, ignore_terminations=False, record_metrics=False)
         else:
-            fns = [_cpu_env_fn(qualified(env_id), kwargs) for _ in range(args.num_envs)]
+            fns = [
+                _cpu_env_fn(qualified(env_id), kwargs, starts, args.demo_start_fraction) for _ in range(args.num_envs)
+            ]
             if args.num_envs == 1:
                 self.envs = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
             else:
@@ -754,6 +783,15 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--bc-coef {args.bc_coef} needs demonstrations to clone: give --bc-demos")
     if args.curriculum and args.control_mode is not None:
         raise ValueError("--control-mode is not accepted with --curriculum: its stages fix pd_ee_delta_pose")
+    check_fraction(args.demo_start_fraction)
+    if args.demo_starts:
+        stages = {env_stage(e) for e in (CURRICULUM if args.curriculum else (args.env_id,))}
+        for path in args.demo_starts:
+            recorded = read_meta(path)["env_info"]["env_kwargs"].get("stage", "high_poly")
+            if recorded not in stages:
+                raise ValueError(
+                    f"--demo-starts {path}: recorded in stage {recorded!r}; this run trains {sorted(stages)}"
+                )
 
 
 def check_policy_fits(config: dict, agent: Agent, path: str) -> None:
@@ -891,6 +929,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                             length=episode_length[finished.mask].cpu().numpy(),
                             success=finished.info["success"],
                             fail=finished.info["fail"],
+                            demo_start=finished.info.get("demo_start", np.zeros(len(finished.info["success"]), bool)),
                         )
                     )
                     episode_return[finished.mask] = 0
@@ -983,9 +1022,14 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             writer.add_scalar("charts/SPS", sps, step_now)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], step_now)
             if finished_stats:
-                ended = {
-                    k: np.concatenate([s[k] for s in finished_stats]) for k in ("ret", "length", "success", "fail")
-                }
+                ended = {k: np.concatenate([s[k] for s in finished_stats]) for k in finished_stats[0]}
+                # Episodes started from a demonstration state (--demo-starts) are counted apart: the env's own
+                # starts are the task.
+                demo = ended.pop("demo_start").astype(bool)
+                if demo.any():
+                    writer.add_scalar("train/demo_start_success", ended["success"][demo].mean(), step_now)
+                ended = {k: v[~demo] for k, v in ended.items()}
+            if finished_stats and len(ended["success"]):
                 for key, value in ended.items():
                     writer.add_scalar(f"train/{'episode_return' if key == 'ret' else key}", value.mean(), step_now)
                 # The sampled policy's episodes: what it does while it explores (the evaluations take its mean).
@@ -1000,7 +1044,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                     )
                 )
             bar.update(batch_size)
-            sampled = f"{training[-1]['success_rate']:.2f}" if finished_stats else "-"  # this rollout's episodes
+            sampled = f"{training[-1]['success_rate']:.2f}" if training and training[-1]["step"] == step_now else "-"
             bar.set_postfix(sps=f"{sps:.0f}", stage=env_id, train_success=sampled)
 
             # ---- curriculum budget, evaluation, checkpoints

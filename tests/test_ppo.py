@@ -367,6 +367,16 @@ def test_warm_starts_that_do_not_fit_are_refused(surgeon_set, tmp_path):
         ppo.load_demos(ppo.Args(bc_demos=("x.h5",), obs_mode="rgb"), HIGH, 7, cpu)
 
 
+def test_demonstration_starts_train_and_are_counted_apart(tmp_path):
+    """Every training episode starts from a recorded state (fraction 1): the run trains on them, none counts as the
+    sampled policy's own-start success, and the evaluation starts from the env's own resets (one per sector)."""
+    high_set = str(REPO / "demos" / "right_2-high_poly.h5")
+    result = ppo.train(tiny(tmp_path, env_id=HIGH, demo_starts=(high_set,), demo_start_fraction=1.0))
+    assert_finite_losses(result)
+    assert result.training == []
+    assert_first_event_rates(result.final, 6)
+
+
 # ------------------------------------------------------------------------------------------------------ bad input
 @pytest.mark.parametrize(
     "overrides, match",
@@ -380,6 +390,11 @@ def test_warm_starts_that_do_not_fit_are_refused(surgeon_set, tmp_path):
         (dict(num_minibatches=3), "--num-minibatches 3 must divide"),
         (dict(bc_coef=0.5), "--bc-coef 0.5 needs demonstrations to clone: give --bc-demos"),
         (dict(bc_coef=-1.0), "--bc-coef -1.0 / --bc-coef-decay 1.0: give >= 0 / in"),
+        (dict(demo_start_fraction=0.0), "fraction=0.0 is not accepted; give a number in"),
+        (
+            dict(env_id=HIGH, demo_starts=(str(REPO / "demos" / "right_2-low_poly.h5"),)),
+            "right_2-low_poly.h5: recorded in stage 'low_poly'; this run trains \\['high_poly'\\]",
+        ),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_runs(tmp_path, overrides, match):
