@@ -22,6 +22,8 @@ from mani_skill_cataract.demos.stats import find_sets, markdown_table
 from mani_skill_cataract.surgeons.profiles import SURGEONS
 
 BUNDLED_EPISODES = 50
+# The set the study's general agent clones holds more: a clone's coverage of the states grows with it.
+BUNDLED_SCALE = {("teacher", "high_poly"): 4}
 TABLE_BEGIN, TABLE_END = (
     "<!-- table: python -m mani_skill_cataract.demos table demos --readme -->",
     "<!-- end table -->",
@@ -55,7 +57,8 @@ def record(
 
 
 def bundle(out: Path = REPO_DEMOS, episodes: int = BUNDLED_EPISODES, only: list[str] | None = None) -> None:
-    """Record every bundled set: each surgeon of SURGEONS in both stages, seeds from 0.
+    """Record every bundled set: each surgeon of SURGEONS in both stages, seeds from 0 (the teacher's high-poly
+    set four times as many episodes).
 
     Args:
         out: folder of the sets.
@@ -65,7 +68,7 @@ def bundle(out: Path = REPO_DEMOS, episodes: int = BUNDLED_EPISODES, only: list[
     names = only or list(SURGEONS)
     for name in names:
         for stage in ("low_poly", "high_poly"):
-            print(record_set(name, stage, episodes, out))
+            print(record_set(name, stage, episodes * BUNDLED_SCALE.get((name, stage), 1), out))
 
 
 def table(folder: tyro.conf.Positional[Path] = REPO_DEMOS, readme: bool = False) -> None:

@@ -48,7 +48,8 @@ class SurgeonProfile:
         pause_steps: steps held still at each phase change.
         approach_side_mm: how far to its hand's side of the entry line the approach ends.
         clearance_mm: height of the approach above the corneal apex.
-        tremor_um, tremor_deg: the hand's tremor (standard deviation per axis) while the edge is in the eye.
+        tremor_um, tremor_deg: the hand's tremor (standard deviation per axis) while the edge is in the eye, or in
+            every phase with ``tremor_everywhere``.
         defect_rate: share of episodes made with one of ``defects`` (names of ``BAD_INCISIONS``), drawn evenly.
         clean: whether its episodes are proper technique (the clean sets), or kept apart (a novice's).
     """
@@ -66,6 +67,7 @@ class SurgeonProfile:
     clearance_mm: float = 1.0
     tremor_um: float = 5.0
     tremor_deg: float = 0.05
+    tremor_everywhere: bool = False
     defect_rate: float = 0.0
     defects: tuple[str, ...] = ()
     clean: bool = True
@@ -118,6 +120,7 @@ class SurgeonProfile:
             clearance_m=self.clearance_mm * MM,
             tremor_m=self.tremor_um * UM,
             tremor_rad=math.radians(self.tremor_deg),
+            tremor_everywhere=self.tremor_everywhere,
         )
         if defect is not None:
             params.update(BAD_INCISIONS[defect])
@@ -160,6 +163,21 @@ SURGEONS.update(
         pause_steps=5,
         approach_side_mm=2.0,
         clearance_mm=1.0,
+    ),
+    # Not a surgeon to adapt to: a teacher to learn the incision from. The textbook incision in every sector,
+    # entered with room on both sides of the entry band, and a hand that trembles 40 um (the most the tissue takes)
+    # in every phase: each step then starts a little off the plan and its action corrects back, so a clone learns
+    # the corrections too, not only the one path (DART, Laskey et al. 2017), and one told the target cuts there.
+    teacher=SurgeonProfile(
+        "teacher",
+        "a teacher: every sector evenly, entry 0.55 mm inside the limbus, a 40 um tremor in every phase",
+        (1.0,) * len(SECTOR_NAMES),
+        handedness="right",
+        entry_offset_mm=(0.55, 0.03),
+        approach_side_mm=0.0,
+        tremor_um=40.0,
+        tremor_deg=0.4,
+        tremor_everywhere=True,
     ),
     novice=SurgeonProfile(
         "novice",
