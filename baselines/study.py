@@ -10,9 +10,11 @@
 Stages, each run in a fixed folder under ``--out``:
 
 1. ``pretrain/seed_<s>``: the general agent (``baselines/ppo.py``): high poly, told the target sector
-   (``observe_target``), warm-started by cloning every clean surgeon's demonstrations with a cloning term in the
-   loss (``--bc-demos``, ``--bc-coef``), then PPO on the technique reward at learning rate 5e-5. (The paper pre-trains by PPO through the
-   curriculum; here that reaches no high-poly success yet, see benchmarks/RESULTS.md.)
+   (``observe_target``), warm-started by cloning the teacher's demonstrations (the textbook incision in every
+   sector with a trembling hand, :data:`~mani_skill_cataract.surgeons.SURGEONS` ``teacher``) with a cloning term in
+   the loss (``--bc-demos``, ``--bc-coef``), then PPO on the technique reward at learning rate 5e-5. (The paper
+   pre-trains by PPO through the curriculum; here that reaches no high-poly success yet, see
+   benchmarks/RESULTS.md.)
 2. ``adapt/<surgeon>/<agent>/seed_<s>``: GAIL (``baselines/gail.py``) from the pre-trained checkpoint, for each of the
    paper's four reward mixes and each surgeon. The env draws its target sector as before; the discriminator never
    sees it, so adapting means cutting where the surgeon cuts, whatever the input says.
@@ -58,8 +60,10 @@ ENV_ID = "CataractIncisionHighPoly-v1"
 # at 5e-5 it held (benchmarks/RESULTS.md).
 FINE_TUNE_LR = 5e-5
 REWARD = "normalized_technique_dense"
-# Clean surgeons' demonstrations (the novice's defects left out): what the general agent is cloned from.
-PRETRAIN_SETS = tuple(name for name, profile in SURGEONS.items() if profile.clean)
+# What the general agent is cloned from: the teacher (every sector, the entry mid-band, corrections shown). The
+# surgeons' own sets enter 0.12-0.27 mm inside the limbus, at the band's edge, and show one path each: their clone
+# raised entry_too_posterior and blunt_tear and succeeded in 0.11 (benchmarks/RESULTS.md).
+PRETRAIN_SETS = ("teacher",)
 
 
 @dataclass(frozen=True)
@@ -107,7 +111,7 @@ class Args:
     demos_dir: Path = REPO_DEMOS
     """folder of the recorded demonstration sets (<surgeon>-high_poly.h5)"""
     pretrain_sets: tuple[str, ...] = PRETRAIN_SETS
-    """the surgeons whose demonstrations the general agent clones (default: every clean surgeon)"""
+    """the surgeons whose demonstrations the general agent clones (default: the teacher)"""
     bc_steps: int = 12_000
     """gradient steps of the pre-training's cloning warm start (learning rate 1e-3)"""
     gail_reward: Literal["logit", "positive"] = "logit"

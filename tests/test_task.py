@@ -378,6 +378,27 @@ def test_technique_reward_guides_the_surgeon_to_zero_in_high_poly():
     assert sum(rewards[:-1]) > 0
 
 
+def test_the_opened_wound_is_observed_from_the_step_it_opens():
+    """The incision's one bit of progress that the blade's pose does not show (at the deepest point the same pose
+    goes on in or comes out) is in the state observation, and stays set while the blade withdraws."""
+    from mani_skill_cataract.surgeons import ReferenceSurgeon
+
+    env = make("high_poly", obs_mode="state_dict")
+    obs, info = env.reset(seed=2)
+    surgeon = ReferenceSurgeon(env)
+    surgeon.reset(2, info)
+    seen = []
+    for _ in range(200):
+        obs, _, terminated, truncated, info = env.step(surgeon.act())
+        seen.append(float(obs["extra"]["incision_opened"][0, 0]))
+        assert seen[-1] == float(info["incision_opened"][0])
+        if terminated or truncated:
+            break
+    assert bool(info["success"][0]) and seen[0] == 0.0 and seen[-1] == 1.0
+    first = seen.index(1.0)
+    assert all(v == 1.0 for v in seen[first:]) and len(seen) - first > 5  # latched through the withdrawal
+
+
 def test_target_sector_is_drawn_seeded_kept_in_state_and_observable():
     env = make("low_poly", target_sector=["right_1", "left_3"], observe_target=True)
     drawn = {}

@@ -75,7 +75,8 @@ class CataractIncisionEnv(CataractSceneEnv):
       ``reward_<term>``: the reward's constants.
 
     Observations: the scene's extras; with a state obs mode also ``tissue_removed`` (voxels per tissue),
-    ``tissue_stress_m3`` (volume the blunt parts displace, per tissue) and ``tip_depth_m``.
+    ``tissue_stress_m3`` (volume the blunt parts displace, per tissue), ``tip_depth_m`` and ``incision_opened``
+    (1 once the wound is open: the incision is then withdrawn rather than advanced).
 
     ``info`` (batched tensors): ``success``, ``fail``, ``stage`` (index into ``STAGES``); ``sector`` and ``half`` of
     the wound (-1 before there is one; its measures read 0 then), ``target_sector``, ``in_target_sector``,
@@ -184,6 +185,9 @@ class CataractIncisionEnv(CataractSceneEnv):
             extra["tip_depth_m"] = (
                 -self.tool_reading().edge_distance_m[:, :1].float()
             )  # the edge's first point: the tip
+            # Latched when the internal opening reaches full width: before it the incision goes on, after it the
+            # blade comes out. The same blade pose at the deepest point means either, so a policy needs this bit.
+            extra["incision_opened"] = self.incision.opened[:, None].float()
         if self.observe_target:  # last: a flat state ends in these six numbers, which a discriminator may leave out
             extra["target_sector"] = torch.nn.functional.one_hot(self.incision.target, len(SECTOR_NAMES)).float()
         return extra
