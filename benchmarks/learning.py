@@ -14,6 +14,10 @@ sector, success counted at the first terminal event. Settings:
 - ``high_poly_bc``: high poly, technique reward, warm-started by behaviour cloning on the bundled
   ``temporal_right_handed-high_poly`` demonstrations (converted once per ``--out`` by ``demos convert``, a step
   not counted in the run's time);
+- ``high_poly_teacher``: ``baselines/study.py``'s pre-training: high poly told the target sector, cloned on the
+  bundled ``teacher-high_poly`` set (12000 steps at 1e-3, log-std -3), then PPO at 5e-5 with the cloning term;
+- ``high_poly_teacher_starts``: the same, half the training episodes started from the teacher's recorded states
+  (``--demo-starts``);
 - ``curriculum``: low poly until its evaluation success reaches 0.8 or for 100k env steps, then high poly
   (``--curriculum``), technique
   reward.
@@ -46,25 +50,43 @@ from mani_skill_cataract.demos.files import atomic_path  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER, TECHNIQUE = "normalized_dense", "normalized_technique_dense"
+BC_SET = "temporal_right_handed-high_poly"  # the bundled set cloned by high_poly_bc
+TEACHER_SET = "teacher-high_poly"
+# baselines/study.py's pre-training recipe (its FINE_TUNE_LR and cloning), on the teacher's set
+TEACHER = dict(
+    env_id="CataractIncisionHighPoly-v1",
+    reward_mode=TECHNIQUE,
+    bc=TEACHER_SET,
+    observe_target=True,
+    bc_steps=12_000,
+    bc_learning_rate=1e-3,
+    bc_log_std=-3.0,
+    bc_coef=1.0,
+    learning_rate=5e-5,
+)
 SETTINGS = {
     "low_poly": dict(env_id="CataractIncisionLowPoly-v1", reward_mode=PAPER),
     "low_poly_technique": dict(env_id="CataractIncisionLowPoly-v1", reward_mode=TECHNIQUE),
     "high_poly": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=PAPER),
     "high_poly_technique": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE),
-    "high_poly_bc": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE, bc=True),
+    "high_poly_bc": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE, bc=BC_SET),
+    "high_poly_teacher": TEACHER,
+    "high_poly_teacher_starts": dict(TEACHER, demo_starts=(str(REPO / "demos" / f"{TEACHER_SET}.h5"),)),
     "curriculum": dict(curriculum=True, curriculum_steps=100_000, reward_mode=TECHNIQUE),
 }
-BC_SET = "temporal_right_handed-high_poly"  # the bundled set cloned by high_poly_bc
 
 
-def bc_demos(out: Path) -> str:
-    """The bundled BC_SET converted into state observations, pd_ee_delta_pose actions and the technique reward
-    (what ppo.py's --bc-demos takes), once per --out folder."""
-    converted = out / "demos" / f"{BC_SET}.state.pd_ee_delta_pose.physx_cpu.h5"
+def bc_demos(out: Path, name: str, observe_target: bool) -> str:
+    """The bundled set ``name`` converted into state observations (with the target's one-hot if the run observes
+    it), pd_ee_delta_pose actions and the technique reward (what ppo.py's --bc-demos takes), once per --out."""
+    obs = "state+target" if observe_target else "state"
+    converted = out / "demos" / f"{name}.{obs}.pd_ee_delta_pose.physx_cpu.h5"
     if not converted.exists():
         started = time.perf_counter()
-        convert_set(REPO / "demos" / f"{BC_SET}.h5", "pd_ee_delta_pose", out / "demos", "state", TECHNIQUE)
-        print(f"converted {BC_SET} for cloning in {time.perf_counter() - started:.0f} s (not in the runs' times)")
+        convert_set(
+            REPO / "demos" / f"{name}.h5", "pd_ee_delta_pose", out / "demos", "state", TECHNIQUE, observe_target
+        )
+        print(f"converted {name} for cloning in {time.perf_counter() - started:.0f} s (not in the runs' times)")
     return str(converted)
 
 
@@ -101,7 +123,7 @@ def run(setting: str, obs_mode: str, seed: int, a: argparse.Namespace) -> list[d
         **{k: v for k, v in SETTINGS[setting].items() if k != "bc"},
     )
     if SETTINGS[setting].get("bc"):
-        args.bc_demos = (bc_demos(a.out),)
+        args.bc_demos = (bc_demos(a.out, SETTINGS[setting]["bc"], args.observe_target),)
     result = ppo.train(args)
     key = dict(setting=setting, obs_mode=obs_mode, seed=seed)
     rows = [dict(key, kind="eval", **_row(e)) for e in result.evaluations]
