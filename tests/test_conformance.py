@@ -43,8 +43,8 @@ FAST = dict(obs_mode="state", render_backend="none")  # where rendering is not u
 CAMERAS = ("top", "side", "corner")
 SIZE = 128
 STATE_DIM = (
-    6 + 6 + 7 + 9 + 1 + 15 + 15 + 1
-)  # qpos, qvel, tcp_pose, blade axes, edge distance, tissue removed + stress, tip depth
+    6 + 6 + 7 + 9 + 1 + 15 + 15 + 1 + 1
+)  # qpos, qvel, tcp_pose, blade axes, edge distance, tissue removed + stress, tip depth, incision opened
 TARGETS = ["right_1", "left_2"]  # drawn per episode: the state must carry the draw
 # info keys that describe the wound and the task so far (the per-step counts and the stress are of the last
 # step only: a restored state has had no step yet, so they read zero; the elastic load relaxes within a step).

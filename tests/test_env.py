@@ -34,8 +34,8 @@ ENV_ID = "CataractIncision-v1"
 CAMERAS = ("top", "side", "corner")
 SIZE = 128
 STATE_DIM = (
-    6 + 6 + 7 + 9 + 1 + 15 + 15 + 1
-)  # qpos, qvel, tcp_pose, blade axes, edge distance, tissue removed + stress, tip depth
+    6 + 6 + 7 + 9 + 1 + 15 + 15 + 1 + 1
+)  # qpos, qvel, tcp_pose, blade axes, edge distance, tissue removed + stress, tip depth, incision opened
 STEP_M = 0.2e-3  # Keratome.MAX_STEP_TRANSLATION_M: a normalised action of 1
 # A pose whose blade tip is 2 mm above the corneal apex, 3 mm temporal, pitched tip-down: every camera sees it.
 TOOL_QPOS_ABOVE_CORNEA = (0.003, 0.0, 0.0145, 0.0, 0.4, 0.0)

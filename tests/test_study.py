@@ -48,6 +48,9 @@ def test_a_tiny_study_reports_resumes_and_reports_from_checkpoints(surgeon_set, 
     # the conditioned agent is told the surgeon's sector: its episodes all have that target
     assert {r["target_sector"] for r in results["Conditioned"]["right_2"]["1"]} == {1}
     assert len(results["NonAdapt"]["right_2"]["1"]) == 6  # one per target sector
+    # the pre-training started half its episodes along the cloned surgeon's recorded incisions
+    pretrain_args = json.loads((out / "pretrain" / "seed_1" / "final_eval.json").read_text())["args"]
+    assert pretrain_args["demo_starts"] == [str(demos_dir / "right_2-high_poly.h5")]
 
     # An interruption: the last adaptation lost its final checkpoint but kept an earlier one.
     kept = out / "adapt" / "right_2" / "NonAdapt" / "seed_1" / "final.pt"
