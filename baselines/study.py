@@ -12,7 +12,8 @@ Stages, each run in a fixed folder under ``--out``:
 1. ``pretrain/seed_<s>``: the general agent (``baselines/ppo.py``): high poly, told the target sector
    (``observe_target``), warm-started by cloning the teacher's demonstrations (the textbook incision in every
    sector with a trembling hand, :data:`~mani_skill_cataract.surgeons.SURGEONS` ``teacher``) with a cloning term in
-   the loss (``--bc-demos``, ``--bc-coef``), then PPO on the technique reward at learning rate 5e-5. (The paper
+   the loss (``--bc-demos``, ``--bc-coef``), then PPO on the technique reward at learning rate 5e-5, half its
+   training episodes started from states along the teacher's incisions (``--demo-starts``). (The paper
    pre-trains by PPO through the curriculum; here that reaches no high-poly success yet, see
    benchmarks/RESULTS.md.)
 2. ``adapt/<surgeon>/<agent>/seed_<s>``: GAIL (``baselines/gail.py``) from the pre-trained checkpoint, for each of the
@@ -286,6 +287,9 @@ def study(args: Args) -> Path:
                     bc_learning_rate=1e-3,
                     bc_log_std=-3.0,  # 10 um a step: the cornea tears under the default's 0.2 mm
                     bc_coef=1.0,
+                    # half the episodes start along the cloned incisions: evaluations 0.42 -> 0.67-0.83 in 10
+                    # minutes against 0.53 without (benchmarks/learning.py's teacher settings)
+                    demo_starts=tuple(str(Path(args.demos_dir) / f"{n}-high_poly.h5") for n in args.pretrain_sets),
                     **common(args, key, run_dir, budget.pretrain_steps),
                 )
                 run_once(ppo.train, run_args, run_dir)
