@@ -229,15 +229,13 @@ def env_kwargs(args: Args, *, video: bool = False) -> dict:
 
 def _cpu_env_fn(env_id: str, kwargs: dict, demo_starts: tuple[str, ...], fraction: float):
     # A closure, pickled by value (cloudpickle) into the worker: it needs only gymnasium, ManiSkill and the plugin.
+    # Only names the worker can import (DemoStarts is the plugin's): this module may not be importable there.
     def make():
         torch.set_num_threads(1)  # one core per worker; the env's tensors are tiny
-        return CPUGymWrapper(with_demo_starts(gym.make(env_id, **kwargs), demo_starts, fraction))
+        env = gym.make(env_id, **kwargs)
+        return CPUGymWrapper(DemoStarts(env, demo_starts, fraction) if demo_starts else env)
 
     return make
-
-
-def with_demo_starts(env: gym.Env, sets: tuple[str, ...], fraction: float) -> gym.Env:
-    return DemoStarts(env, sets, fraction) if sets else env
 
 
 def env_stage(env_id: str) -> str:
@@ -278,7 +276,7 @@ class TrainEnvs:
         starts = stage_demo_starts(args, env_id)
         if self.gpu:
             env = gym.make(qualified(env_id), num_envs=args.num_envs, **kwargs)
-            env = with_demo_starts(env, starts, args.demo_start_fraction)
+            env = DemoStarts(env, starts, args.demo_start_fraction) if starts else env
             self.envs = ManiSkillVectorEnv(env, args.num_envs, ignore_terminations=False, record_metrics=False)
         else:
             fns = [

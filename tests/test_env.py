@@ -74,6 +74,7 @@ def test_state_obs_is_the_flattened_state_dict(make_env):
             "tissue_removed",
             "tissue_stress_m3",
             "tip_depth_m",
+            "incision_opened",
         )
     ]
     assert torch.allclose(a, torch.cat(parts, dim=1), atol=1e-7)
