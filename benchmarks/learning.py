@@ -14,10 +14,10 @@ sector, success counted at the first terminal event. Settings:
 - ``high_poly_bc``: high poly, technique reward, warm-started by behaviour cloning on the bundled
   ``temporal_right_handed-high_poly`` demonstrations (converted once per ``--out`` by ``demos convert``, a step
   not counted in the run's time);
-- ``high_poly_teacher``: ``baselines/study.py``'s pre-training: high poly told the target sector, cloned on the
+- ``high_poly_teacher``: high poly told the target sector, cloned on the
   bundled ``teacher-high_poly`` set (12000 steps at 1e-3, log-std -3), then PPO at 5e-5 with the cloning term;
 - ``high_poly_teacher_starts``: the same, half the training episodes started from the teacher's recorded states
-  (``--demo-starts``);
+  (``--demo-starts``): ``baselines/study.py``'s pre-training;
 - ``curriculum``: low poly until its evaluation success reaches 0.8 or for 100k env steps, then high poly
   (``--curriculum``), technique
   reward.
@@ -52,7 +52,7 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER, TECHNIQUE = "normalized_dense", "normalized_technique_dense"
 BC_SET = "temporal_right_handed-high_poly"  # the bundled set cloned by high_poly_bc
 TEACHER_SET = "teacher-high_poly"
-# baselines/study.py's pre-training recipe (its FINE_TUNE_LR and cloning), on the teacher's set
+# baselines/study.py's pre-training recipe (its FINE_TUNE_LR and cloning), on the teacher's set, without its starts
 TEACHER = dict(
     env_id="CataractIncisionHighPoly-v1",
     reward_mode=TECHNIQUE,
