@@ -45,9 +45,9 @@ from tqdm import tqdm
 
 from mani_skill_cataract.agents.keratome import CONTROL_MODES
 from mani_skill_cataract.demos.dataset import DemoTransitions
-from mani_skill_cataract.demos.files import DemoSetError, atomic_path, read_meta, write_json
+from mani_skill_cataract.demos.files import DemoSetError, atomic_path, write_json
 from mani_skill_cataract.demos.record import SUMMARY_KEYS
-from mani_skill_cataract.demos.starts import DemoStarts, check_fraction
+from mani_skill_cataract.demos.starts import DemoStarts, check_fraction, recorded_stage
 from mani_skill_cataract.incision import SECTOR_NAMES
 
 PLUGIN = "mani_skill_cataract"
@@ -246,9 +246,7 @@ def env_stage(env_id: str) -> str:
 def stage_demo_starts(args: Args, env_id: str) -> tuple[str, ...]:
     """The --demo-starts sets recorded in ``env_id``'s stage (with --curriculum, the other stage gets none)."""
     stage = env_stage(env_id)
-    return tuple(
-        s for s in args.demo_starts if read_meta(s)["env_info"]["env_kwargs"].get("stage", "high_poly") == stage
-    )
+    return tuple(s for s in args.demo_starts if recorded_stage(s) == stage)
 
 
 @dataclass
@@ -785,7 +783,7 @@ def check_args(args: Args) -> None:
     if args.demo_starts:
         stages = {env_stage(e) for e in (CURRICULUM if args.curriculum else (args.env_id,))}
         for path in args.demo_starts:
-            recorded = read_meta(path)["env_info"]["env_kwargs"].get("stage", "high_poly")
+            recorded = recorded_stage(path)
             if recorded not in stages:
                 raise ValueError(
                     f"--demo-starts {path}: recorded in stage {recorded!r}; this run trains {sorted(stages)}"

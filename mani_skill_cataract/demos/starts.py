@@ -24,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from mani_skill_cataract.demos.files import DemoSetError, open_set, set_paths
+from mani_skill_cataract.agents.keratome.blade import DEFAULT_BLADE_WIDTH_MM
+from mani_skill_cataract.demos.files import DemoSetError, open_set, read_meta, set_paths
 
 # Env kwargs a recorded state depends on: a set recorded with others holds states of another eye, blade or task.
 MATCHED_KWARGS = ("stage", "blade_width_mm", "eye_params", "voxel_size_m", "technique_rules")
@@ -46,6 +47,11 @@ def _nest(flat: dict[str, np.ndarray]) -> dict:
             node = node.setdefault(p, {})
         node[leaf] = value
     return tree
+
+
+def recorded_stage(path: str | Path) -> str:
+    """The stage a set was recorded in (its env kwargs leave out the default, high poly)."""
+    return read_meta(path)["env_info"]["env_kwargs"].get("stage", "high_poly")
 
 
 def check_fraction(fraction: float) -> float:
@@ -98,7 +104,8 @@ class DemoStarts(gym.Wrapper):
             voxel_size_m=base.voxel_size_m,
             technique_rules=base.technique_rules.to_dict(),
         )
-        defaults = dict(stage="high_poly", blade_width_mm=2.75, eye_params={}, voxel_size_m=0.05e-3)
+        # what a recording leaves out is the env default (the voxel size: CataractIncision-v1's DEFAULT_VOXEL_SIZE_M)
+        defaults = dict(stage="high_poly", blade_width_mm=DEFAULT_BLADE_WIDTH_MM, eye_params={}, voxel_size_m=0.05e-3)
         for key in MATCHED_KWARGS:
             want = recorded.get(key, defaults.get(key, have[key]))
             same = math.isclose(want, have[key]) if isinstance(want, float) else want == have[key]
