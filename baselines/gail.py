@@ -14,6 +14,10 @@ The GAIL reward's form (``--gail-reward``): ``logit``, log D - log(1 - D), the d
 looks like the surgeon's and negative where it does not; ``positive``, -log(1 - D) (GAIL's original), is positive on
 every step, so it pays an agent for making episodes long, and this task ends an episode on success.
 
+An agent told the target sector (``--observe-target``, as the study's pre-trained one is) adapts with
+``--choose-target``: it picks the sector of each episode itself (ppo.py's ``TargetChoice``, valued by the mixed
+returns), since the surgeon's sector is what it is to find out; the discriminator never sees the sector's one-hot.
+
 The demonstrations: ``demos/<surgeon>-<stage>.h5`` (the stage of ``--env-id``), converted once into
 ``<runs dir>/demos/`` with the run's observations, ``pd_ee_delta_pose`` actions and rewards
 (``python -m mani_skill_cataract.demos convert``), or a converted set given with ``--demos``.

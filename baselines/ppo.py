@@ -92,6 +92,13 @@ class Args:
     """width and height (pixels) of the cameras with --obs-mode rgb; smaller is faster (tests use 16)"""
     observe_target: bool = False
     """add the target sector's one-hot to the observation (the task does not need the target to succeed)"""
+    choose_target: bool = False
+    """the agent picks its own target sector for each episode instead of the env's draw (a policy told the target
+    that adapts to a surgeon it is not told the sector of: baselines/gail.py): an epsilon-greedy bandit over the six
+    sectors, each valued by the returns (on the reward learned from) of its recent episodes; evaluated in the sector
+    it values most. Needs --observe-target"""
+    target_explore: float = 0.3
+    """share of a --choose-target agent's training episodes that start in a random sector instead of its best"""
     reward_mode: Literal["normalized_technique_dense", "technique_dense", "normalized_dense", "dense", "sparse"] = (
         "normalized_technique_dense"
     )
@@ -624,16 +631,22 @@ class Evaluator:
 
     @torch.no_grad()
     def run(
-        self, agent: Agent, episodes: int, video_dir: Path | None = None, targets: list[int] | None = None
+        self,
+        agent: Agent,
+        episodes: int,
+        video_dir: Path | None = None,
+        targets: list[int] | None = None,
+        told: int | None = None,
     ) -> tuple[dict, list[dict]]:
         """(summary, outcomes) of ``episodes`` episodes per target sector (``targets``: these sectors' indices, by
-        default all six); videos of each sector's first episode."""
+        default all six); videos of each sector's first episode. ``told``: every episode's target is this sector
+        (an agent's own choice, :class:`TargetChoice`), on the seeds of the sectors it replaces."""
         outcomes = []
         for target in range(len(SECTOR_NAMES)) if targets is None else targets:
             for start in range(0, episodes, self.num_envs):
                 seeds = [self.seed + 1000 * target + start + j for j in range(self.num_envs)]
                 frames = [] if video_dir is not None and start == 0 else None
-                records = self._episodes(agent, target, seeds, frames)
+                records = self._episodes(agent, target if told is None else told, seeds, frames)
                 outcomes += [episode_outcome(r) for r in records[: episodes - start]]
                 if frames:
                     video_dir.mkdir(parents=True, exist_ok=True)
@@ -679,6 +692,81 @@ def log_summary(writer: SummaryWriter, prefix: str, summary: dict, step: int) ->
             writer.add_scalar(f"{prefix}/{key}", value, step)
 
 
+# ------------------------------------------------------------------------------------------------------ own target
+class TargetChoice:
+    """The target sector an agent picks for itself (``--choose-target``): an epsilon-greedy bandit over the sectors.
+
+    A policy told the target (``--observe-target``) cuts where it is told; the reference paper's adapted agents are
+    told nothing and cut where their reward leads them. Here the sector becomes the agent's own choice: each
+    training episode starts in the sector with the best value (a share ``explore`` in a random one) and the sector's
+    one-hot, the state's last six numbers, replaces the env's draw in every observation of the episode. A sector's
+    value is the running mean return of its episodes on the reward the agent learns from (with GAIL, the mix), so
+    a surgeon's discriminator draws the choice to the surgeon's sector while the env's reward alone leaves it where
+    the policy succeeds most. Sectors not yet tried come first. The env's reward does not depend on the target.
+    """
+
+    RATE = 0.1  # the running mean's least weight on a new episode: the values follow a policy that changes
+
+    def __init__(self, num_envs: int, explore: float, device: torch.device):
+        n = len(SECTOR_NAMES)
+        self.explore, self.device = explore, device
+        self.values = torch.zeros(n, dtype=torch.float64)
+        self.counts = torch.zeros(n, dtype=torch.int64)
+        self.current = torch.zeros(num_envs, dtype=torch.int64, device=device)
+        self.returns = torch.zeros(num_envs, device=device)
+
+    def best(self) -> int:
+        """The tried sector with the highest value (the first sector before any episode ended)."""
+        return best_sector(self.state_dict())
+
+    def start(self, mask: torch.Tensor | None = None) -> None:
+        """Pick the sector of the episodes that start in the envs of ``mask`` (all when None)."""
+        rows = torch.arange(len(self.current), device=self.device) if mask is None else mask.nonzero()[:, 0]
+        untried = (self.counts == 0).nonzero()[:, 0]
+        greedy = int(untried[0]) if len(untried) else self.best()
+        draws = torch.full((len(rows),), greedy, dtype=torch.int64)
+        explore = torch.rand(len(rows)) < self.explore
+        draws[explore] = torch.randint(len(SECTOR_NAMES), (int(explore.sum()),))
+        self.current[rows] = draws.to(self.device)
+
+    def write(self, obs: dict[str, torch.Tensor], mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """``obs`` (of all envs, or of those in ``mask``) told the envs' chosen sectors, in place."""
+        chosen = self.current if mask is None else self.current[mask]
+        obs["state"][:, -len(SECTOR_NAMES) :] = nn.functional.one_hot(chosen, len(SECTOR_NAMES)).float()
+        return obs
+
+    def record(self, rewards: torch.Tensor, dones: torch.Tensor, states: torch.Tensor) -> None:
+        """Value the sectors by the episodes that ended in a rollout: its (T, N) rewards and dones and (T, N, D)
+        states (each told its episode's sector). Returns carry over from one rollout into the next."""
+        sectors = states[..., -len(SECTOR_NAMES) :].argmax(-1)
+        for t in range(len(rewards)):
+            self.returns += rewards[t]
+            for env in dones[t].nonzero()[:, 0].tolist():
+                sector = int(sectors[t, env])
+                self.counts[sector] += 1
+                rate = max(1.0 / int(self.counts[sector]), self.RATE)
+                self.values[sector] += rate * (float(self.returns[env]) - self.values[sector])
+                self.returns[env] = 0.0
+
+    def state_dict(self) -> dict:
+        # Not the running returns: a resumed run resets its envs, so the episodes they belong to are gone.
+        return dict(values=self.values.clone(), counts=self.counts.clone())
+
+    def load_state_dict(self, state: dict) -> None:
+        self.values.copy_(state["values"])
+        self.counts.copy_(state["counts"])
+
+
+def best_sector(state: dict) -> int:
+    return int(torch.where(state["counts"] > 0, state["values"], -torch.inf).argmax())
+
+
+def chosen_target(path: str | Path) -> int | None:
+    """The sector a ``--choose-target`` checkpoint's agent values most (where it is evaluated); None for others."""
+    state = load_checkpoint(path).get("target_choice")
+    return None if state is None else best_sector(state)
+
+
 # ------------------------------------------------------------------------------------------------------ a learned reward
 class RewardModel(Protocol):
     """A learned reward that replaces (or mixes into) the env's for learning, refitted on every rollout: GAIL's
@@ -703,6 +791,7 @@ def save_checkpoint(
     progress: dict,
     args: Args,
     reward_model: RewardModel | None = None,
+    target_choice: TargetChoice | None = None,
 ) -> None:
     rng = dict(torch=torch.get_rng_state())
     if torch.cuda.is_available():
@@ -717,6 +806,8 @@ def save_checkpoint(
     )
     if reward_model is not None:
         state["reward_model"] = reward_model.state_dict()
+    if target_choice is not None:
+        state["target_choice"] = target_choice.state_dict()
     with atomic_path(path) as tmp:  # an interrupted save leaves the previous checkpoint whole
         torch.save(state, tmp)
 
@@ -780,6 +871,12 @@ def check_args(args: Args) -> None:
     if args.curriculum and args.control_mode is not None:
         raise ValueError("--control-mode is not accepted with --curriculum: its stages fix pd_ee_delta_pose")
     check_fraction(args.demo_start_fraction)
+    if args.choose_target and not args.observe_target:
+        raise ValueError("--choose-target needs --observe-target: the agent is told the sector it chooses")
+    if args.choose_target and args.demo_starts:
+        raise ValueError("--choose-target with --demo-starts is not accepted: a recorded state is in its own sector")
+    if not 0 <= args.target_explore <= 1:
+        raise ValueError(f"--target-explore {args.target_explore} is not accepted: give a share in [0, 1]")
     if args.demo_starts:
         stages = {env_stage(e) for e in (CURRICULUM if args.curriculum else (args.env_id,))}
         for path in args.demo_starts:
@@ -850,6 +947,12 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
     started = time.perf_counter()
     deadline = started + 60 * args.max_train_minutes if args.max_train_minutes is not None else math.inf
     bar = tqdm(total=args.total_timesteps, initial=start_step, unit="step", dynamic_ncols=True)
+    choice = TargetChoice(args.num_envs, args.target_explore, device) if args.choose_target else None
+    if choice is not None and resumed is not None and "target_choice" in resumed:
+        choice.load_state_dict(resumed["target_choice"])
+
+    def told() -> int | None:  # where a --choose-target agent is evaluated
+        return None if choice is None else choice.best()
 
     def record_evaluation(step: int, env_id: str, summary: dict) -> dict:
         evaluations.append(dict(step=step, env_id=env_id, elapsed_s=time.perf_counter() - started, summary=summary))
@@ -863,6 +966,9 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
         envs = TrainEnvs(args, env_id, device)
         evaluator = Evaluator(args, env_id, device)
         next_obs = envs.reset(seed=args.seed + progress["global_step"])
+        if choice is not None:
+            choice.start()
+            choice.write(next_obs)
         if agent is None:
             agent = make_agent(next_obs, envs.action_dim, args.init_log_std).to(device)
             optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -885,7 +991,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 tqdm.write(f"behaviour cloning on {bc['transitions']} transitions: action MSE {bc['bc_loss']:.4f}")
                 for key, value in bc.items():
                     writer.add_scalar(f"bc/{key}", value, 0)
-                record_evaluation(0, env_id, evaluator.run(agent, args.num_eval_episodes)[0])  # the clone alone
+                record_evaluation(0, env_id, evaluator.run(agent, args.num_eval_episodes, told=told())[0])  # the clone
             buffers = {
                 k: torch.zeros((args.num_steps,) + v.shape, dtype=v.dtype, device=device) for k, v in next_obs.items()
             }
@@ -910,6 +1016,11 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                     action, logprob, _, value = agent.get_action_and_value(next_obs)
                 actions[step], logprobs[step], values[step] = action, logprob, value
                 next_obs, reward, terminated, truncated, finished = envs.step(action)
+                if choice is not None:  # the ended episodes' last observations keep their sector, new ones pick
+                    if finished is not None:
+                        choice.write(finished.obs, finished.mask)
+                        choice.start(finished.mask)
+                    choice.write(next_obs)
                 rewards[step], dones[step] = reward, (terminated | truncated).float()
                 episode_return += reward
                 episode_length += 1
@@ -938,6 +1049,11 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 learn_rewards, model_logs = reward_model.rollout_rewards(agent, buffers, actions, rewards)
                 for key, value in model_logs.items():
                     writer.add_scalar(f"reward_model/{key}", value, progress["global_step"])
+            if choice is not None:
+                choice.record(learn_rewards, dones, buffers["state"])
+                for sector, value in zip(SECTOR_NAMES, choice.values.tolist()):
+                    writer.add_scalar(f"target_choice/value_{sector}", value, progress["global_step"])
+                writer.add_scalar("target_choice/best", choice.best(), progress["global_step"])
             with torch.no_grad():
                 next_values = next_state_values(values, agent.get_value(next_obs), dones, final_values)
                 advantages = compute_gae(learn_rewards, values, next_values, dones, args.gamma, args.gae_lambda)
@@ -1051,14 +1167,16 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 progress["next_eval_step"] = step_now + args.eval_freq
                 video_dir = run_dir / "videos" / f"step_{step_now}" if args.capture_video else None
                 summary = record_evaluation(
-                    step_now, env_id, evaluator.run(agent, args.num_eval_episodes, video_dir)[0]
+                    step_now, env_id, evaluator.run(agent, args.num_eval_episodes, video_dir, told=told())[0]
                 )
                 if not last_stage and summary["success_rate"] >= args.curriculum_threshold:
                     switch = True
                 if switch:
                     progress["phase"], progress["phase_start_step"] = phase + 1, step_now
                 if args.save_model:
-                    save_checkpoint(run_dir / f"ckpt_{step_now}.pt", agent, optimizer, progress, args, reward_model)
+                    save_checkpoint(
+                        run_dir / f"ckpt_{step_now}.pt", agent, optimizer, progress, args, reward_model, choice
+                    )
             elif switch:
                 progress["phase"], progress["phase_start_step"] = phase + 1, step_now
         envs.close()
@@ -1069,12 +1187,12 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
 
     bar.close()
     final, final_outcomes = evaluator.run(
-        agent, args.final_eval_episodes, run_dir / "videos" / "final" if args.capture_video else None
+        agent, args.final_eval_episodes, run_dir / "videos" / "final" if args.capture_video else None, told=told()
     )
     evaluator.close()
     sps = (progress["global_step"] - start_step) / train_time if train_time > 0 else float("nan")
     if args.save_model:
-        save_checkpoint(run_dir / "final.pt", agent, optimizer, progress, args, reward_model)
+        save_checkpoint(run_dir / "final.pt", agent, optimizer, progress, args, reward_model, choice)
     log_summary(writer, "final", final, progress["global_step"])
     writer.close()
     report = dict(

@@ -17,8 +17,10 @@ Stages, each run in a fixed folder under ``--out``:
    pre-trains by PPO through the curriculum; here that reaches no high-poly success yet, see
    benchmarks/RESULTS.md.)
 2. ``adapt/<surgeon>/<agent>/seed_<s>``: GAIL (``baselines/gail.py``) from the pre-trained checkpoint, for each of the
-   paper's four reward mixes and each surgeon. The env draws its target sector as before; the discriminator never
-   sees it, so adapting means cutting where the surgeon cuts, whatever the input says.
+   paper's four reward mixes and each surgeon. An adapted agent is not told the surgeon's sector: it picks the
+   sector of each episode itself (``--choose-target``: a bandit over the six valued by the episodes' mixed returns;
+   the discriminator never sees the sector), so the surgeon's discriminator draws it to the surgeon's sector and
+   the env's reward alone (NonAdapt) leaves it where it succeeds most. It is evaluated in the sector it chose.
 3. ``report/``: ``python -m mani_skill_cataract.evaluate`` over the pre-trained (as ``Conditioned``) and adapted
    runs (Table II, SCR, quality, reasons, plots) and ``report/README.md``, which says the budget it was made with.
 
@@ -211,7 +213,8 @@ def bundle(runs: list[Path], root: Path, dest: Path) -> None:
         target.mkdir(parents=True, exist_ok=True)
         saved = ppo.load_checkpoint(run / "final.pt")
         with atomic_path(target / "final.pt") as tmp:
-            torch.save({k: saved[k] for k in ("agent", "agent_config", "args", "progress")}, tmp)
+            kept = ("agent", "agent_config", "args", "progress", "target_choice")
+            torch.save({k: saved[k] for k in kept if k in saved}, tmp)
         with atomic_path(target / "final_eval.json") as tmp:
             tmp.write_text((run / "final_eval.json").read_text())
 
@@ -234,7 +237,9 @@ def write_readme(out: Path, args: Args, budget: Budget, timings: dict[str, float
             if args.budget == "laptop"
             else "."
         ),
-        "- Wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + ".\n",
+        "- Wall time of this invocation (runs it found done were not rerun): "
+        + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items())
+        + ".\n",
     ]
     for name, heading in (
         ("scr.md", None),
@@ -302,6 +307,7 @@ def study(args: Args) -> Path:
                     gail_reward=args.gail_reward,
                     demos=demos[surgeon],
                     checkpoint=str(pretrained[seed] / "final.pt"),
+                    choose_target=True,  # not told the surgeon's sector: the agent picks its own
                     **common(args, seed, run_dir, budget.adapt_steps),
                 )
                 run_once(gail.train, run_args, run_dir)

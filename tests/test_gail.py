@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 import sys
 from pathlib import Path
@@ -106,6 +107,32 @@ def test_a_short_adaptation_trains_saves_and_resumes(surgeon_set, tmp_path):
     assert set(saved["reward_model"]) == {"disc", "optimizer"}  # the discriminator is saved with the policy
     resumed = gail.main(argv(96) + ["--resume", str(result.run_dir / "ckpt_64.pt")])
     assert resumed.start_step == 64 and resumed.global_step == 96 and resumed.run_dir == result.run_dir
+
+
+def test_an_agent_not_told_the_sector_picks_its_own_and_is_evaluated_there(surgeon_set, tmp_path):
+    from mani_skill_cataract.demos.convert import convert_set
+
+    told = convert_set(
+        surgeon_set.parent / "right_2-high_poly.h5",
+        "pd_ee_delta_pose",
+        tmp_path / "demos",
+        obs_mode="state",
+        reward_mode="normalized_dense",
+        observe_target=True,
+    )
+    argv = ["--demos", str(told), "--runs-dir", str(tmp_path), "--num-envs", "1", "--observe-target"]
+    argv += ["--choose-target", "--target-explore", "1", "--num-steps", "32", "--num-minibatches", "2"]
+    argv += ["--update-epochs", "2", "--max-episode-steps", "16", "--eval-freq", "64", "--num-eval-episodes", "1"]
+    argv += ["--final-eval-episodes", "1", "--reward-mode", "normalized_dense", "--total-timesteps", "64"]
+    result = gail.main(argv)
+    saved = ppo.load_checkpoint(result.run_dir / "final.pt")
+    assert int(saved["target_choice"]["counts"].sum()) == 64 // 16  # every ended episode valued its sector
+    best = ppo.chosen_target(result.run_dir / "final.pt")
+    tried = saved["target_choice"]["counts"] > 0
+    assert tried[best] and saved["target_choice"]["values"][best] == saved["target_choice"]["values"][tried].max()
+    report = json.loads((result.run_dir / "final_eval.json").read_text())
+    assert len(report["episodes"]) == 6  # one per sector's seeds, every one told the chosen sector
+    assert {e["target_sector"] for e in report["episodes"]} == {best}
 
 
 def test_bad_adaptations_are_refused(surgeon_set, tmp_path):

@@ -377,6 +377,40 @@ def test_demonstration_starts_train_and_are_counted_apart(tmp_path):
     assert_first_event_rates(result.final, 6)
 
 
+# ------------------------------------------------------------------------------------------------------ own target
+def test_a_chosen_target_is_valued_by_the_returns_of_its_episodes():
+    choice = ppo.TargetChoice(num_envs=2, explore=0.0, device=torch.device("cpu"))
+    told = lambda sectors: torch.nn.functional.one_hot(torch.tensor(sectors), 6).float()  # noqa: E731
+    # Two rollouts of 3 steps. Env 0: an episode in sector 4 over steps 0-1 (return 1.5), then one in sector 1 that
+    # ends in the second rollout (return 0.5 + 0.25 + 0.25 = 1.0, carried over). Env 1: sector 2 throughout (return
+    # -2.0, ending at the second rollout's second step).
+    states = torch.stack([told([4, 2]), told([4, 2]), told([1, 2])])
+    rewards = torch.tensor([[1.0, -1.0], [0.5, -0.5], [0.5, 0.0]])
+    dones = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
+    choice.record(rewards, dones, states)
+    assert choice.counts.tolist() == [0, 0, 0, 0, 1, 0] and choice.values[4] == pytest.approx(1.5)
+    rewards, dones = torch.tensor([[0.25, 0.0], [0.25, -0.5], [0.0, 0.0]]), torch.tensor([[0, 0], [1, 1], [0, 0.0]])
+    choice.record(rewards, dones, torch.stack([told([1, 2])] * 3))
+    assert choice.counts.tolist() == [0, 1, 1, 0, 1, 0]
+    assert choice.values[1] == pytest.approx(1.0) and choice.values[2] == pytest.approx(-2.0)
+    assert choice.best() == 4  # the highest value among the tried sectors: where it is evaluated
+    choice.start()
+    assert choice.current.tolist() == [0, 0]  # training: untried sectors first
+    choice.counts[[0, 3, 5]] = 1
+    choice.start()
+    assert choice.current.tolist() == [4, 4]  # then, without exploration, every new episode in the best
+    obs = choice.write(dict(state=torch.zeros(2, 10)))
+    assert obs["state"][:, -6:].argmax(1).tolist() == [4, 4] and obs["state"][:, :4].abs().sum() == 0
+    # A new episode's value weighs in at least RATE: the values follow a policy that changes.
+    choice.counts[4] = 100
+    choice.record(torch.tensor([[0.5, 0.0]]), torch.tensor([[1.0, 0.0]]), told([4, 2])[None])
+    assert choice.values[4] == pytest.approx(1.5 + ppo.TargetChoice.RATE * (0.5 - 1.5))
+    torch.manual_seed(0)
+    exploring = ppo.TargetChoice(num_envs=600, explore=1.0, device=torch.device("cpu"))
+    exploring.start()
+    assert np.bincount(exploring.current.numpy(), minlength=6).min() > 60  # uniform over the six
+
+
 # ------------------------------------------------------------------------------------------------------ bad input
 @pytest.mark.parametrize(
     "overrides, match",
@@ -394,6 +428,12 @@ def test_demonstration_starts_train_and_are_counted_apart(tmp_path):
         (
             dict(env_id=HIGH, demo_starts=(str(REPO / "demos" / "right_2-low_poly.h5"),)),
             "right_2-low_poly.h5: recorded in stage 'low_poly'; this run trains \\['high_poly'\\]",
+        ),
+        (dict(choose_target=True), "--choose-target needs --observe-target"),
+        (dict(observe_target=True, target_explore=1.5), "--target-explore 1.5 is not accepted: give a share in"),
+        (
+            dict(observe_target=True, choose_target=True, demo_starts=(str(REPO / "demos" / "right_2-low_poly.h5"),)),
+            "--choose-target with --demo-starts is not accepted",
         ),
     ],
 )

@@ -7,7 +7,9 @@ A checkpoint knows its env, observations, seed and (GAIL) its agent preset and s
 ``--episodes`` deterministic episodes per target sector (mean action, first terminal event, fixed seeds) and its
 episodes' incision summaries become ``results[agent][surgeon][training seed]``. A PPO run (no surgeon) counts as
 agent ``PPO`` for every surgeon of ``--surgeons``; one that observes the target sector (``--observe-target``) as
-agent ``Conditioned``, one policy told each surgeon's sector in turn (6 x ``--episodes`` episodes with that target). Written into ``--out``:
+agent ``Conditioned``, one policy told each surgeon's sector in turn (6 x ``--episodes`` episodes with that target).
+An agent that chooses its own target (``--choose-target``, the study's adapted agents) is told the sector it values
+most in every episode, on the same seeds. Written into ``--out``:
 
 - ``adssr.{md,csv,json}``, ``scr.{md,csv,json}``: the reference paper's Table II and SCR, mean +- standard error
   over training seeds, beside the paper's numbers;
@@ -71,7 +73,8 @@ def describe(ppo, path: Path, surgeons: list[str]):
     if "surgeon" in saved:
         name, own = saved["agent"], [saved["surgeon"]]
     else:  # told the target sector, a policy is told the surgeon's: one policy for all surgeons
-        name, own = ("Conditioned" if saved.get("observe_target") else "PPO"), surgeons
+        told = saved.get("observe_target") and not saved.get("choose_target")
+        name, own = ("Conditioned" if told else "PPO"), surgeons
     if own[0] not in SECTOR_NAMES:
         raise SystemExit(
             f"{path}: adapted to {own[0]!r}, not a one-sector surgeon {SECTOR_NAMES}: the tables are per sector"
@@ -86,8 +89,8 @@ def run_episodes(
     """The checkpoint's evaluation episodes' incision summaries (per target sector, or ``targets`` only), and its
     run's learning curve (if its report is there)."""
     evaluator = ppo.Evaluator(args, args.env_id, ppo.torch.device("cpu"))
-    try:
-        _, outcomes = evaluator.run(ppo.load_agent(path), episodes, targets=targets)
+    try:  # an agent that chooses its own target (ppo.py --choose-target) is told the sector it chose
+        _, outcomes = evaluator.run(ppo.load_agent(path), episodes, targets=targets, told=ppo.chosen_target(path))
     finally:
         evaluator.close()
     report = path.parent / "final_eval.json"
