@@ -739,14 +739,17 @@ class TargetChoice:
         """Value the sectors by the episodes that ended in a rollout: its (T, N) rewards and dones and (T, N, D)
         states (each told its episode's sector). Returns carry over from one rollout into the next."""
         sectors = states[..., -len(SECTOR_NAMES) :].argmax(-1)
-        for t in range(len(rewards)):
+        ended_sectors, ended_returns = [], []
+        for t in range(len(rewards)):  # on the learner's device, read back once below
             self.returns += rewards[t]
-            for env in dones[t].nonzero()[:, 0].tolist():
-                sector = int(sectors[t, env])
-                self.counts[sector] += 1
-                rate = max(1.0 / int(self.counts[sector]), self.RATE)
-                self.values[sector] += rate * (float(self.returns[env]) - self.values[sector])
-                self.returns[env] = 0.0
+            ended = dones[t] > 0
+            ended_sectors.append(sectors[t][ended])
+            ended_returns.append(self.returns[ended])
+            self.returns[ended] = 0.0
+        for sector, ret in zip(torch.cat(ended_sectors).tolist(), torch.cat(ended_returns).tolist()):
+            self.counts[sector] += 1
+            rate = max(1.0 / int(self.counts[sector]), self.RATE)
+            self.values[sector] += rate * (ret - self.values[sector])
 
     def state_dict(self) -> dict:
         # Not the running returns: a resumed run resets its envs, so the episodes they belong to are gone.

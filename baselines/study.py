@@ -6,6 +6,7 @@
     python baselines/study.py --out runs/study    # again, after an interruption: it goes on where it stopped
     python baselines/study.py --from-checkpoints checkpoints/study   # the report from bundled agents, no training
     python baselines/study.py --bundle checkpoints/study             # (re)make the bundled agents from a study
+    python baselines/study.py --pretrained runs/<a longer ppo.py run>  # adapt from your own pre-trained agent
 
 Stages, each run in a fixed folder under ``--out``:
 
@@ -53,6 +54,7 @@ import ppo  # noqa: E402
 
 from mani_skill_cataract.demos.convert import convert_set  # noqa: E402
 from mani_skill_cataract.demos.files import REPO_DEMOS, atomic_path  # noqa: E402
+from mani_skill_cataract.evaluate.__main__ import checkpoint_path  # noqa: E402
 from mani_skill_cataract.evaluate.__main__ import main as evaluate  # noqa: E402
 from mani_skill_cataract.evaluate.tables import AGENTS  # noqa: E402
 from mani_skill_cataract.incision.sectors import SECTOR_NAMES, check_sector  # noqa: E402
@@ -115,6 +117,11 @@ class Args:
     """folder of the recorded demonstration sets (<surgeon>-high_poly.h5)"""
     pretrain_sets: tuple[str, ...] = PRETRAIN_SETS
     """the surgeons whose demonstrations the general agent clones (default: the teacher)"""
+    pretrained: tuple[Path, ...] = ()
+    """adapt from these pre-trained agents instead of pre-training (run folders with final.pt, or checkpoints; one
+    per seed, in --seeds' order): ppo.py runs on CataractIncisionHighPoly-v1 told the target sector
+    (--observe-target), e.g. longer than the budget's. They are evaluated as Conditioned and bundled as
+    pretrain/seed_<s>"""
     bc_steps: int = 12_000
     """gradient steps of the pre-training's cloning warm start (learning rate 1e-3)"""
     gail_reward: Literal["logit", "positive"] = "logit"
@@ -150,6 +157,20 @@ def resolved(args: Args) -> Budget:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(budget, name)} is not accepted: give at least 1")
     if not budget.seeds:
         raise ValueError("--seeds is empty: give at least one training seed")
+    if args.pretrained:
+        if len(args.pretrained) != len(budget.seeds):
+            raise ValueError(
+                f"--pretrained: {len(args.pretrained)} agent(s) for seeds {budget.seeds}: give one per seed"
+            )
+        if args.from_checkpoints is not None:
+            raise ValueError("--pretrained with --from-checkpoints is not accepted: the checkpoints hold their own")
+        for path in args.pretrained:
+            saved = ppo.load_checkpoint(checkpoint_path(path))["args"]
+            if saved.get("curriculum") or saved["env_id"].split(":")[-1] != ENV_ID or not saved["observe_target"]:
+                raise ValueError(
+                    f"--pretrained {path}: trained on {saved['env_id']} (curriculum {saved.get('curriculum')}, "
+                    f"observe_target {saved['observe_target']}); give a {ENV_ID} run told the target sector"
+                )
     return budget
 
 
@@ -205,18 +226,21 @@ def run_once(train, run_args, run_dir: Path) -> Path:
     return final
 
 
-def bundle(runs: list[Path], root: Path, dest: Path) -> None:
-    """Small copies of ``runs`` (under ``root``) into ``dest``: what evaluation needs of a checkpoint (the policy,
-    its configuration, the run's flags and progress) and the run's final_eval.json (its learning curve)."""
-    for run in runs:
-        target = dest / run.relative_to(root)
+def bundle(runs: dict[Path, Path], dest: Path) -> None:
+    """Small copies of ``runs`` (each a study folder's place, relative, and the checkpoint there) into ``dest``:
+    what evaluation needs of a checkpoint (the policy, its configuration, the run's flags and progress, an own
+    target's values) and the run's final_eval.json (its learning curve)."""
+    for place, checkpoint in runs.items():
+        target = dest / place
         target.mkdir(parents=True, exist_ok=True)
-        saved = ppo.load_checkpoint(run / "final.pt")
+        saved = ppo.load_checkpoint(checkpoint)
         with atomic_path(target / "final.pt") as tmp:
             kept = ("agent", "agent_config", "args", "progress", "target_choice")
             torch.save({k: saved[k] for k in kept if k in saved}, tmp)
-        with atomic_path(target / "final_eval.json") as tmp:
-            tmp.write_text((run / "final_eval.json").read_text())
+        report = checkpoint.parent / "final_eval.json"
+        if report.is_file():  # (a given pre-trained checkpoint's run may not have finished)
+            with atomic_path(target / "final_eval.json") as tmp:
+                tmp.write_text(report.read_text())
 
 
 def write_readme(out: Path, args: Args, budget: Budget, timings: dict[str, float]) -> Path:
@@ -228,7 +252,13 @@ def write_readme(out: Path, args: Args, budget: Budget, timings: dict[str, float
         + (f" from the checkpoints in `{args.from_checkpoints}`" if args.from_checkpoints else "")
         + f" on {platform.node()} ({platform.processor() or platform.machine()}, torch {torch.__version__}).\n",
         f"- Budget: surgeons {', '.join(budget.surgeons)}; seeds {', '.join(map(str, budget.seeds))}; agents "
-        f"{', '.join(args.agents)} (GAIL reward {args.gail_reward}); pre-training {budget.pretrain_steps} env steps after cloning; each GAIL run "
+        f"{', '.join(args.agents)} (GAIL reward {args.gail_reward}); pre-training "
+        + (
+            f"{budget.pretrain_steps} env steps after cloning"
+            if not args.pretrained
+            else f"given (--pretrained {' '.join(map(str, args.pretrained))})"
+        )
+        + "; each GAIL run "
         f"{budget.adapt_steps} env steps; evaluation: {budget.eval_episodes} episode(s) per target sector and agent "
         f"({args.num_envs} envs, {args.sim_backend}).",
         "- The paper adapts to every sector's surgeon over more seeds and far longer runs"
@@ -264,22 +294,26 @@ def study(args: Args) -> Path:
     timings: dict[str, float] = {}
     root = Path(args.from_checkpoints) if args.from_checkpoints is not None else out
     pretrained = {seed: root / "pretrain" / f"seed_{seed}" for seed in budget.seeds}
+    given = dict(zip(budget.seeds, args.pretrained))  # --pretrained: these instead
     adapted = {
         (s, a, seed): root / "adapt" / s / a / f"seed_{seed}"
         for s in budget.surgeons
         for a in args.agents
         for seed in budget.seeds
     }
-    runs = [*pretrained.values(), *adapted.values()]  # the pre-trained agent is told the target: "Conditioned"
+    # each run's place in the study folder and its checkpoint; the pre-trained agent is told the target: "Conditioned"
+    checkpoints = {run.relative_to(root): run / "final.pt" for run in [*pretrained.values(), *adapted.values()]}
+    checkpoints.update({pretrained[seed].relative_to(root): checkpoint_path(given[seed]) for seed in given})
+    runs = list(checkpoints.values())
     if args.from_checkpoints is not None:
-        missing = [str(r) for r in runs if not (r / "final.pt").is_file()]
+        missing = [str(r.parent) for r in runs if not r.is_file()]
         if missing:
             raise FileNotFoundError(f"--from-checkpoints {root}: no final.pt in {', '.join(missing)}")
     else:
         started = time.perf_counter()
         demos = converted_demos(args, list(dict.fromkeys([*args.pretrain_sets, *budget.surgeons])))
         timings["demonstrations"] = time.perf_counter() - started
-        jobs = [("pretrain", seed, pretrained[seed]) for seed in budget.seeds] + [
+        jobs = [("pretrain", seed, pretrained[seed]) for seed in budget.seeds if seed not in given] + [
             ("adapt", key, run_dir) for key, run_dir in adapted.items()
         ]
         for kind, key, run_dir in tqdm(jobs, desc="study", unit="run"):
@@ -306,7 +340,7 @@ def study(args: Args) -> Path:
                     agent=agent,
                     gail_reward=args.gail_reward,
                     demos=demos[surgeon],
-                    checkpoint=str(pretrained[seed] / "final.pt"),
+                    checkpoint=str(checkpoints[pretrained[seed].relative_to(root)]),
                     choose_target=True,  # not told the surgeon's sector: the agent picks its own
                     **common(args, seed, run_dir, budget.adapt_steps),
                 )
@@ -322,7 +356,7 @@ def study(args: Args) -> Path:
     timings["evaluation"] = time.perf_counter() - started
     readme = write_readme(out, args, budget, timings)
     if args.bundle is not None:
-        bundle(runs, root, Path(args.bundle))
+        bundle(checkpoints, Path(args.bundle))
     with atomic_path(out / "report" / "study.json") as tmp:
         tmp.write_text(json.dumps(dict(args=str(args), budget=dataclasses.asdict(budget), timings=timings), indent=2))
     print(f"wrote {readme}")

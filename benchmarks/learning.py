@@ -119,7 +119,7 @@ def run(setting: str, obs_mode: str, seed: int, a: argparse.Namespace) -> list[d
         eval_freq=a.eval_freq,
         num_eval_episodes=a.eval_episodes,
         final_eval_episodes=a.final_episodes,
-        save_model=False,
+        save_model=a.save_model,
         **{k: v for k, v in SETTINGS[setting].items() if k != "bc"},
     )
     if SETTINGS[setting].get("bc"):
@@ -194,6 +194,9 @@ def main() -> None:
     parser.add_argument("--sensor-size", type=int, default=64, help="camera size of the pixel runs")
     parser.add_argument("--target", type=float, default=0.95, help="success rate whose first time is reported")
     parser.add_argument("--out", type=Path, default=Path("runs/learning"))
+    parser.add_argument(
+        "--save-model", action="store_true", help="keep each run's checkpoints (under --out/runs), e.g. to adapt from"
+    )
     parser.add_argument("--from-csv", type=Path, help="no runs: the plot and table of this learning.csv, into --out")
     a = parser.parse_args()
     if a.from_csv is not None:

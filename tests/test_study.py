@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "baselines"))
 import study  # noqa: E402
@@ -68,6 +69,21 @@ def test_a_tiny_study_reports_resumes_and_reports_from_checkpoints(surgeon_set, 
     study.study(tiny(out, demos_dir, bundle=bundled))  # nothing left to train: evaluates, then bundles
     small = bundled / "adapt" / "right_2" / "PurelyAdapt" / "seed_1" / "final.pt"
     assert small.stat().st_size < 0.5 * (interrupted / "final.pt").stat().st_size  # no optimizer, no discriminator
+    # Adapting from a given pre-trained agent: no pre-training of its own, the agent evaluated as Conditioned.
+    given = tmp_path / "given"
+    study.study(tiny(given, demos_dir, agents=("NonAdapt",), pretrained=(out / "pretrain" / "seed_1",)))
+    assert not (given / "pretrain").exists()
+    adapted = json.loads((given / "adapt" / "right_2" / "NonAdapt" / "seed_1" / "final_eval.json").read_text())
+    assert adapted["args"]["checkpoint"] == str(out / "pretrain" / "seed_1" / "final.pt")
+    assert "given (--pretrained" in (given / "report" / "README.md").read_text()
+    conditioned = json.loads((given / "report" / "episodes.json").read_text())["results"]["Conditioned"]
+    assert conditioned == json.loads((report / "episodes.json").read_text())["results"]["Conditioned"]
+    untold = tmp_path / "untold.pt"  # a pre-trained agent not told the target cannot pick one
+    saved = torch.load(out / "pretrain" / "seed_1" / "final.pt", weights_only=True)
+    saved["args"]["observe_target"] = False
+    torch.save(saved, untold)
+    with pytest.raises(ValueError, match=r"observe_target False\); give a CataractIncisionHighPoly-v1 run told"):
+        study.study(tiny(tmp_path / "untold", demos_dir, pretrained=(untold,)))
     again = tmp_path / "from_checkpoints"
     study.study(tiny(again, tmp_path / "nowhere", from_checkpoints=bundled))
     assert (again / "report" / "README.md").is_file() and not (again / "demos").exists()
@@ -83,6 +99,8 @@ def test_a_tiny_study_reports_resumes_and_reports_from_checkpoints(surgeon_set, 
         (dict(pretrain_sets=("nobody",)), ValueError, r"--pretrain-sets \['nobody'\]: give some of"),
         (dict(adapt_steps=0), ValueError, "--adapt-steps 0 is not accepted: give at least 1"),
         (dict(seeds=()), ValueError, "--seeds is empty"),
+        (dict(pretrained=(Path("a"), Path("b"))), ValueError, r"--pretrained: 2 agent\(s\) for seeds \(1,\): give one"),
+        (dict(pretrained=(Path("nowhere"),)), SystemExit, "nowhere: no checkpoint"),
     ],
 )
 def test_bad_studies_are_refused_before_anything_runs(tmp_path, overrides, error, match):
