@@ -720,7 +720,10 @@ class TargetChoice:
         return best_sector(self.state_dict())
 
     def start(self, mask: torch.Tensor | None = None) -> None:
-        """Pick the sector of the episodes that start in the envs of ``mask`` (all when None)."""
+        """Pick the sector of the episodes that start in the envs of ``mask`` (all when None: fresh envs, a stage's
+        or a resumed run's, whose episodes have no return yet)."""
+        if mask is None:
+            self.returns.zero_()
         rows = torch.arange(len(self.current), device=self.device) if mask is None else mask.nonzero()[:, 0]
         untried = (self.counts == 0).nonzero()[:, 0]
         greedy = int(untried[0]) if len(untried) else self.best()

@@ -394,8 +394,10 @@ def test_a_chosen_target_is_valued_by_the_returns_of_its_episodes():
     assert choice.counts.tolist() == [0, 1, 1, 0, 1, 0]
     assert choice.values[1] == pytest.approx(1.0) and choice.values[2] == pytest.approx(-2.0)
     assert choice.best() == 4  # the highest value among the tried sectors: where it is evaluated
+    choice.returns += 3.0  # episodes under way
     choice.start()
     assert choice.current.tolist() == [0, 0]  # training: untried sectors first
+    assert choice.returns.tolist() == [0.0, 0.0]  # fresh envs (a stage's, a resumed run's): no return carried
     choice.counts[[0, 3, 5]] = 1
     choice.start()
     assert choice.current.tolist() == [4, 4]  # then, without exploration, every new episode in the best
