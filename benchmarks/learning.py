@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import sys
 import time
 from pathlib import Path
@@ -153,7 +154,7 @@ def first_hit(rows: list[dict], target: float) -> str:
 
 
 def plot(rows: list[dict], path: Path) -> None:
-    fig, (by_step, by_time) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    fig, (by_step, by_time) = plt.subplots(1, 2, figsize=(11, 6), sharey=True)
     runs = sorted({(r["setting"], r["obs_mode"], r["seed"]) for r in rows})
     for i, key in enumerate(runs):
         colour = f"C{i % 10}"
@@ -169,11 +170,12 @@ def plot(rows: list[dict], path: Path) -> None:
     by_time.set_xlabel("wall time (min)")
     by_step.set_ylabel("success rate")
     by_step.set_title("solid: evaluation, mean action; dotted: training, sampled actions", fontsize=8)
-    by_time.legend(fontsize=6)
+    handles, labels = by_step.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=6)  # below the panels, not over the curves
     for ax in (by_step, by_time):
         ax.grid(alpha=0.3)
         ax.set_ylim(-0.02, 1.02)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07 + 0.014 * math.ceil(len(labels) / 3), 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format="png")
 
