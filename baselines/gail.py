@@ -41,7 +41,8 @@ import ppo  # noqa: E402
 
 from mani_skill_cataract.demos.convert import convert_set  # noqa: E402
 from mani_skill_cataract.demos.dataset import DemoTransitions  # noqa: E402
-from mani_skill_cataract.demos.files import REPO_DEMOS, DemoSetError, read_meta  # noqa: E402
+from mani_skill_cataract.demos.files import REPO_DEMOS, DemoSetError  # noqa: E402
+from mani_skill_cataract.demos.starts import recorded_stage  # noqa: E402
 from mani_skill_cataract.evaluate.tables import AGENT_MIXES  # noqa: E402
 from mani_skill_cataract.incision import SECTOR_NAMES  # noqa: E402
 from mani_skill_cataract.surgeons.profiles import surgeon as check_surgeon  # noqa: E402
@@ -94,14 +95,10 @@ def mix(args: Args) -> tuple[float, float]:
     return weights
 
 
-def stage_of(env_id: str) -> str:
-    return "low_poly" if "LowPoly" in env_id else "high_poly"
-
-
 def demo_set(args: Args) -> Path:
     """The demonstration set to adapt to: --demos, or the bundled set of --surgeon at the env's stage, converted
     into the run's observations (state: flat; rgb: state_dict, whose extras the discriminator reads) once."""
-    stage = stage_of(args.env_id)
+    stage = ppo.env_stage(args.env_id)
     if args.demos is not None:
         path = Path(args.demos)
     else:
@@ -119,7 +116,7 @@ def demo_set(args: Args) -> Path:
                 reward_mode=args.reward_mode,
                 observe_target=args.observe_target,
             )
-    have = read_meta(path)["env_info"]["env_kwargs"].get("stage", "high_poly")
+    have = recorded_stage(path)
     if have != stage:
         raise DemoSetError(f"{path}: demonstrations of stage {have!r}, but {args.env_id} is {stage!r}")
     return path

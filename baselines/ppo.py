@@ -717,7 +717,7 @@ class TargetChoice:
 
     def best(self) -> int:
         """The tried sector with the highest value (the first sector before any episode ended)."""
-        return best_sector(self.state_dict())
+        return best_sector(self.values, self.counts)
 
     def start(self, mask: torch.Tensor | None = None) -> None:
         """Pick the sector of the episodes that start in the envs of ``mask`` (all when None: fresh envs, a stage's
@@ -763,14 +763,14 @@ class TargetChoice:
         self.counts.copy_(state["counts"])
 
 
-def best_sector(state: dict) -> int:
-    return int(torch.where(state["counts"] > 0, state["values"], -torch.inf).argmax())
+def best_sector(values: torch.Tensor, counts: torch.Tensor) -> int:
+    return int(torch.where(counts > 0, values, -torch.inf).argmax())
 
 
 def chosen_target(path: str | Path) -> int | None:
     """The sector a ``--choose-target`` checkpoint's agent values most (where it is evaluated); None for others."""
     state = load_checkpoint(path).get("target_choice")
-    return None if state is None else best_sector(state)
+    return None if state is None else best_sector(state["values"], state["counts"])
 
 
 # ------------------------------------------------------------------------------------------------------ a learned reward

@@ -79,7 +79,7 @@ def describe(ppo, path: Path, surgeons: list[str]):
         raise SystemExit(
             f"{path}: adapted to {own[0]!r}, not a one-sector surgeon {SECTOR_NAMES}: the tables are per sector"
         )
-    stage = "low_poly" if "LowPoly" in args.env_id else "high_poly"
+    stage = ppo.env_stage(args.env_id)
     return name, own, int(saved["seed"]), stage, args
 
 
