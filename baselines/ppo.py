@@ -96,7 +96,7 @@ class Args:
     """the agent picks its own target sector for each episode instead of the env's draw (a policy told the target
     that adapts to a surgeon it is not told the sector of: baselines/gail.py): an epsilon-greedy bandit over the six
     sectors, each valued by the returns (on the reward learned from) of its recent episodes; evaluated in the sector
-    it values most. Needs --observe-target"""
+    it chose most often. Needs --observe-target"""
     target_explore: float = 0.3
     """share of a --choose-target agent's training episodes that start in a random sector instead of its best"""
     reward_mode: Literal["normalized_technique_dense", "technique_dense", "normalized_dense", "dense", "sparse"] = (
@@ -703,6 +703,9 @@ class TargetChoice:
     value is the running mean return of its episodes on the reward the agent learns from (with GAIL, the mix), so
     a surgeon's discriminator draws the choice to the surgeon's sector while the env's reward alone leaves it where
     the policy succeeds most. Sectors not yet tried come first. The env's reward does not depend on the target.
+    Evaluations tell the agent the sector it chose most often (ties: the higher value), not the one it values most
+    at the end: neighbouring sectors' values can cross on one episode's return, while the count is what the
+    greedy choice held for most of the run (the "robust child" of Monte Carlo tree search).
     """
 
     RATE = 0.1  # the running mean's least weight on a new episode: the values follow a policy that changes
@@ -717,7 +720,11 @@ class TargetChoice:
 
     def best(self) -> int:
         """The tried sector with the highest value (the first sector before any episode ended)."""
-        return best_sector(self.values, self.counts)
+        return int(torch.where(self.counts > 0, self.values, -torch.inf).argmax())
+
+    def evaluated(self) -> int:
+        """The sector an evaluation tells the agent: the one chosen most often."""
+        return most_chosen(self.values, self.counts)
 
     def start(self, mask: torch.Tensor | None = None) -> None:
         """Pick the sector of the episodes that start in the envs of ``mask`` (all when None: fresh envs, a stage's
@@ -763,14 +770,17 @@ class TargetChoice:
         self.counts.copy_(state["counts"])
 
 
-def best_sector(values: torch.Tensor, counts: torch.Tensor) -> int:
-    return int(torch.where(counts > 0, values, -torch.inf).argmax())
+def most_chosen(values: torch.Tensor, counts: torch.Tensor) -> int:
+    """The sector with the most episodes; among equal counts, the higher value."""
+    tied = counts == counts.max()
+    return int(torch.where(tied, values, -torch.inf).argmax())
 
 
 def chosen_target(path: str | Path) -> int | None:
-    """The sector a ``--choose-target`` checkpoint's agent values most (where it is evaluated); None for others."""
+    """The sector a ``--choose-target`` checkpoint's agent is evaluated in (``TargetChoice.evaluated``); None for
+    others."""
     state = load_checkpoint(path).get("target_choice")
-    return None if state is None else best_sector(state["values"], state["counts"])
+    return None if state is None else most_chosen(state["values"], state["counts"])
 
 
 # ------------------------------------------------------------------------------------------------------ a learned reward
@@ -958,7 +968,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
         choice.load_state_dict(resumed["target_choice"])
 
     def told() -> int | None:  # where a --choose-target agent is evaluated
-        return None if choice is None else choice.best()
+        return None if choice is None else choice.evaluated()
 
     def record_evaluation(step: int, env_id: str, summary: dict) -> dict:
         evaluations.append(dict(step=step, env_id=env_id, elapsed_s=time.perf_counter() - started, summary=summary))
@@ -1060,6 +1070,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 for sector, value in zip(SECTOR_NAMES, choice.values.tolist()):
                     writer.add_scalar(f"target_choice/value_{sector}", value, progress["global_step"])
                 writer.add_scalar("target_choice/best", choice.best(), progress["global_step"])
+                writer.add_scalar("target_choice/evaluated", choice.evaluated(), progress["global_step"])
             with torch.no_grad():
                 next_values = next_state_values(values, agent.get_value(next_obs), dones, final_values)
                 advantages = compute_gae(learn_rewards, values, next_values, dones, args.gamma, args.gae_lambda)

@@ -129,7 +129,8 @@ def test_an_agent_not_told_the_sector_picks_its_own_and_is_evaluated_there(surge
     assert int(saved["target_choice"]["counts"].sum()) == 64 // 16  # every ended episode valued its sector
     best = ppo.chosen_target(result.run_dir / "final.pt")
     tried = saved["target_choice"]["counts"] > 0
-    assert tried[best] and saved["target_choice"]["values"][best] == saved["target_choice"]["values"][tried].max()
+    counts = saved["target_choice"]["counts"]
+    assert tried[best] and counts[best] == counts.max()  # evaluated in the sector it chose most often
     report = json.loads((result.run_dir / "final_eval.json").read_text())
     assert len(report["episodes"]) == 6  # one per sector's seeds, every one told the chosen sector
     assert {e["target_sector"] for e in report["episodes"]} == {best}

@@ -393,7 +393,8 @@ def test_a_chosen_target_is_valued_by_the_returns_of_its_episodes():
     choice.record(rewards, dones, torch.stack([told([1, 2])] * 3))
     assert choice.counts.tolist() == [0, 1, 1, 0, 1, 0]
     assert choice.values[1] == pytest.approx(1.0) and choice.values[2] == pytest.approx(-2.0)
-    assert choice.best() == 4  # the highest value among the tried sectors: where it is evaluated
+    assert choice.best() == 4  # the highest value among the tried sectors: the greedy choice
+    assert choice.evaluated() == 4  # chosen as often as sectors 1 and 2 (once each), and valued higher
     choice.returns += 3.0  # episodes under way
     choice.start()
     assert choice.current.tolist() == [0, 0]  # training: untried sectors first
@@ -407,6 +408,9 @@ def test_a_chosen_target_is_valued_by_the_returns_of_its_episodes():
     choice.counts[4] = 100
     choice.record(torch.tensor([[0.5, 0.0]]), torch.tensor([[1.0, 0.0]]), told([4, 2])[None])
     assert choice.values[4] == pytest.approx(1.5 + ppo.TargetChoice.RATE * (0.5 - 1.5))
+    # Evaluations follow the count, not a late crossing of two values.
+    choice.values[1] = 5.0
+    assert choice.best() == 1 and choice.evaluated() == 4
     torch.manual_seed(0)
     exploring = ppo.TargetChoice(num_envs=600, explore=1.0, device=torch.device("cpu"))
     exploring.start()

@@ -8,8 +8,8 @@ A checkpoint knows its env, observations, seed and (GAIL) its agent preset and s
 episodes' incision summaries become ``results[agent][surgeon][training seed]``. A PPO run (no surgeon) counts as
 agent ``PPO`` for every surgeon of ``--surgeons``; one that observes the target sector (``--observe-target``) as
 agent ``Conditioned``, one policy told each surgeon's sector in turn (6 x ``--episodes`` episodes with that target).
-An agent that chooses its own target (``--choose-target``, the study's adapted agents) is told the sector it values
-most in every episode, on the same seeds. Written into ``--out``:
+An agent that chooses its own target (``--choose-target``, the study's adapted agents) is told the sector it chose
+most often in every episode, on the same seeds. Written into ``--out``:
 
 - ``adssr.{md,csv,json}``, ``scr.{md,csv,json}``: the reference paper's Table II and SCR, mean +- standard error
   over training seeds, beside the paper's numbers;
