@@ -12,6 +12,7 @@ tests that need a known state reset it first.
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -27,6 +28,7 @@ from mani_skill_cataract.anatomy import CORNEA_LAYERS, EyeParams, Tissue
 from mani_skill_cataract.envs.cataract_scene import (
     STAGE_CONTROL_MODE,
     START_HEIGHT_ABOVE_APEX_M,
+    START_HELD_HEADING_RAD,
     START_RADIUS_M,
 )
 
@@ -186,6 +188,22 @@ def test_tool_starts_outside_the_eye(make_env):
         starts.append(tip.clone())
     # The start is random: 20 seeds give 20 different tips.
     assert len({tuple(np.round(t.numpy(), 7)) for t in starts}) == 20
+
+
+@pytest.mark.parametrize("kwargs", [dict(stage="low_poly", control_mode="pd_ee_delta_pos"), dict(hold_rotation=True)])
+def test_a_tool_that_cannot_turn_starts_heading_at_the_eye(make_env, kwargs):
+    held, free = make_env(obs_mode="state_dict", **kwargs), make_env(obs_mode="state_dict")
+    assert held.unwrapped.rotation_held and not free.unwrapped.rotation_held
+
+    def heading_off_axis_deg(env, seed):  # between the blade's heading and the way to the axis, seen from above
+        extra = env.reset(seed=seed)[0]["extra"]
+        inward, heading = -extra["tcp_pose"][0, :2], extra["blade_axes"][0, :2]
+        cos = (inward @ heading) / (inward.norm() * heading.norm())
+        return math.degrees(math.acos(float(cos.clamp(-1, 1))))
+
+    held_deg = [heading_off_axis_deg(held, s) for s in range(12)]
+    assert max(held_deg) <= math.degrees(START_HELD_HEADING_RAD) + 0.5, held_deg
+    assert max(heading_off_axis_deg(free, s) for s in range(12)) > 90  # a tool that turns starts at any heading
 
 
 def test_edge_distance_turns_negative_in_tissue(make_env):

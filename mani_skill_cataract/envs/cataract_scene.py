@@ -49,6 +49,10 @@ START_HEIGHT_ABOVE_APEX_M = (1.0e-3, 5.0e-3)
 START_RADIUS_M = 8.0e-3
 START_PITCH_RAD = (math.radians(10.0), math.radians(35.0))
 START_ROLL_RAD = math.radians(10.0)
+# A tool that cannot turn (``hold_rotation``, ``pd_ee_delta_pos``) starts pointing at the eye's axis within this, as
+# a hand brings the blade in: from any heading, a held blade must reach the one limbus point its heading enters at,
+# and a policy's noise, not its mean action, learned to cut its way in from there (benchmarks/RESULTS.md).
+START_HELD_HEADING_RAD = math.radians(30.0)
 EDGE_SAMPLES_PER_EDGE = 9
 
 
@@ -60,7 +64,8 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
     ``corner`` (upper corner view). A 512x512 ``render_camera`` serves ``render()``.
 
     **Randomizations:** the tool starts at a random pose above the eye (its tip 1-5 mm above the apex's height,
-    within 8 mm of the axis, any heading, pitched 10-35 degrees tip-down, rolled up to 10 degrees); with
+    within 8 mm of the axis, any heading, pitched 10-35 degrees tip-down, rolled up to 10 degrees; a tool whose
+    rotation is held heads at the eye's axis within 30 degrees); with
     ``randomize_anatomy`` every dimension of the eye within its published range.
 
     Keyword arguments (beyond ManiSkill's):
@@ -160,6 +165,11 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
             )
         return robot_uids
 
+    @property
+    def rotation_held(self) -> bool:
+        """Whether actions leave the tool's orientation as it is (``hold_rotation``, or ``pd_ee_delta_pos``)."""
+        return self.hold_rotation or self.agent.control_mode == "pd_ee_delta_pos"
+
     # ---------------------------------------------------------------------------------------------- config
     @property
     def _default_sim_config(self):
@@ -244,12 +254,16 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
         u = lambda k, lo, hi: lo + (hi - lo) * draws[:, k]  # noqa: E731
         r = START_RADIUS_M * torch.sqrt(draws[:, 0])
         phi = u(1, -math.pi, math.pi)
+        if self.rotation_held:
+            heading = phi + math.pi + u(3, -START_HELD_HEADING_RAD, START_HELD_HEADING_RAD)
+        else:
+            heading = u(3, -math.pi, math.pi)
         qpos = torch.stack(
             [
                 r * torch.cos(phi),
                 r * torch.sin(phi),
                 self.eye.apex_m[env_idx, 2] + u(2, *START_HEIGHT_ABOVE_APEX_M),
-                u(3, -math.pi, math.pi),
+                heading,
                 u(4, *START_PITCH_RAD),
                 u(5, -START_ROLL_RAD, START_ROLL_RAD),
             ],
