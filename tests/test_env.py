@@ -201,8 +201,12 @@ def test_a_tool_that_cannot_turn_starts_heading_at_the_eye(make_env, kwargs):
         cos = (inward @ heading) / (inward.norm() * heading.norm())
         return math.degrees(math.acos(float(cos.clamp(-1, 1))))
 
-    held_deg = [heading_off_axis_deg(held, s) for s in range(12)]
+    held_deg, yaws = [], []
+    for seed in range(40):
+        held_deg.append(heading_off_axis_deg(held, seed))
+        yaws.append(float(held.unwrapped.agent.robot.get_qpos()[0, 3]))
     assert max(held_deg) <= math.degrees(START_HELD_HEADING_RAD) + 0.5, held_deg
+    assert max(map(abs, yaws)) <= math.pi + 1e-6, yaws  # within the yaw joint's range, which a controller clips to
     assert max(heading_off_axis_deg(free, s) for s in range(12)) > 90  # a tool that turns starts at any heading
 
 

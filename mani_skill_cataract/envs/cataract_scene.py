@@ -254,8 +254,10 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
         u = lambda k, lo, hi: lo + (hi - lo) * draws[:, k]  # noqa: E731
         r = START_RADIUS_M * torch.sqrt(draws[:, 0])
         phi = u(1, -math.pi, math.pi)
-        if self.rotation_held:
-            heading = phi + math.pi + u(3, -START_HELD_HEADING_RAD, START_HELD_HEADING_RAD)
+        if self.rotation_held:  # phi + pi (back at the axis) + the spread, wrapped into [-pi, pi): yaw stops at 2 pi
+            heading = (
+                torch.remainder(phi + u(3, -START_HELD_HEADING_RAD, START_HELD_HEADING_RAD), 2 * math.pi) - math.pi
+            )
         else:
             heading = u(3, -math.pi, math.pi)
         qpos = torch.stack(
