@@ -156,20 +156,23 @@ def first_hit(rows: list[dict], target: float) -> str:
 def plot(rows: list[dict], path: Path) -> None:
     fig, (by_step, by_time) = plt.subplots(1, 2, figsize=(11, 6), sharey=True)
     runs = sorted({(r["setting"], r["obs_mode"], r["seed"]) for r in rows})
-    for i, key in enumerate(runs):
-        colour = f"C{i % 10}"
+    settings = sorted({key[:2] for key in runs})  # one colour per setting, one marker per seed
+    seeds = sorted({key[2] for key in runs})
+    for key in runs:
+        colour, marker = f"C{settings.index(key[:2]) % 10}", "o^sDvP*X"[seeds.index(key[2]) % 8]
         for kind, style in (("eval", "-"), ("train", ":")):
             mine = [r for r in rows if (r["setting"], r["obs_mode"], r["seed"]) == key and r["kind"] == kind]
             mine = [r for r in mine if not r.get("final")]
-            label = f"{key[0]} {key[1]} seed {key[2]}" + (" (sampled, training)" if kind == "train" else "")
+            label = f"{key[0]} {key[1]} seed {key[2]}" if kind == "eval" else None  # the sampled curve: same colour
             steps, times = [r["step"] for r in mine], [r["elapsed_s"] / 60 for r in mine]
             success = [r["success_rate"] for r in mine]
-            by_step.plot(steps, success, style, color=colour, marker="." if kind == "eval" else None, label=label)
-            by_time.plot(times, success, style, color=colour, marker="." if kind == "eval" else None, label=label)
+            style_kw = dict(color=colour, marker=marker if kind == "eval" else None, markersize=3, label=label)
+            by_step.plot(steps, success, style, **style_kw)
+            by_time.plot(times, success, style, **style_kw)
     by_step.set_xlabel("env steps")
     by_time.set_xlabel("wall time (min)")
     by_step.set_ylabel("success rate")
-    by_step.set_title("solid: evaluation, mean action; dotted: training, sampled actions", fontsize=8)
+    by_step.set_title("solid: evaluation, mean action; dotted: training, sampled actions (same colour)", fontsize=8)
     handles, labels = by_step.get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=6)  # below the panels, not over the curves
     for ax in (by_step, by_time):

@@ -460,7 +460,7 @@ def test_a_checkpoint_of_other_shapes_is_refused(state_run, tmp_path):
 def test_ppo_learns_the_low_poly_stage_well_above_random(tmp_path):
     """24k env steps (about 1.5 minutes here) on the technique reward: the sampled policy's episodes succeed far
     more often than at the start, when it acts at random. Seed 2: of the four seeds benchmarked (README), seed 1
-    is the one that learns slowly (no success yet at 24k env steps, 0.53 at 5 minutes; the others 0.87-1.00)."""
+    never enters the eye (0.00 at 5 minutes; the others 0.97-1.00)."""
     args = ppo.Args(
         seed=2,
         runs_dir=str(tmp_path),
