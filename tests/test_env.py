@@ -533,7 +533,7 @@ def test_the_two_stage_ids_share_their_spaces_and_the_low_poly_one_holds_the_rot
             after = env.unwrapped.agent.tcp_pose
             turned = float((quaternion_to_matrix(after.q) - quaternion_to_matrix(before.q)).abs().max())
             moved[eid] = (float(after.p[0, 0] - before.p[0, 0]), turned)
-        assert moved["CataractIncisionLowPoly-v1"][1] == 0.0  # held
+        assert moved["CataractIncisionLowPoly-v1"][1] < 1e-6  # held (float32 rounding of the drive's pose only)
         assert moved["CataractIncisionHighPoly-v1"][1] > 0.01  # turned (2 deg about z)
         for dx, _ in moved.values():
             assert abs(dx - STEP_M) < 1e-5  # both move the tip 0.2 mm along +x
