@@ -84,6 +84,10 @@ class Args:
     """evaluation success rate (first terminal event) of the low-poly stage that moves the curriculum on"""
     curriculum_steps: int = 500_000
     """most env steps spent on the low-poly stage before moving on regardless"""
+    released_log_std: float = -2.0
+    """log-std, once high poly moves them, of the action's dims the low-poly stage held (its rotation, which the policy
+    never sampled there; also for a --checkpoint trained in low poly): small, so the policy enters high poly turning
+    the blade little, as it learned to cut"""
     control_mode: str | None = None
     """control mode of --env-id (None: the env's own; the curriculum's stages fix pd_ee_delta_pose)"""
     obs_mode: Literal["state", "rgb"] = "state"
@@ -248,6 +252,19 @@ def _cpu_env_fn(env_id: str, kwargs: dict, demo_starts: tuple[str, ...], fractio
 def env_stage(env_id: str) -> str:
     """The stage an env id registers (CataractIncision-v1: its default, high poly)."""
     return gym.spec(env_id.split(":")[-1]).kwargs.get("stage", "high_poly")  # the plugin is imported here
+
+
+def held_action_dims(env_id: str, action_dim: int) -> tuple[int, ...]:
+    """The action's dims ``env_id`` ignores: with ``hold_rotation``, ``pd_ee_delta_pose``'s rotation (its last three)."""
+    return tuple(range(3, action_dim)) if gym.spec(env_id.split(":")[-1]).kwargs.get("hold_rotation") else ()
+
+
+def release(agent: Agent, held_in: str, moved_in: str, log_std: float) -> None:
+    """Set to ``log_std`` the log-std of the action's dims that ``held_in`` ignored and ``moved_in`` moves."""
+    dim = agent.config["action_dim"]
+    dims = sorted(set(held_action_dims(held_in, dim)) - set(held_action_dims(moved_in, dim)))
+    with torch.no_grad():
+        agent.actor_logstd[0, dims] = log_std
 
 
 def stage_demo_starts(args: Args, env_id: str) -> tuple[str, ...]:
@@ -425,6 +442,14 @@ class Agent(nn.Module):
         self.critic = mlp(features, 1, out_std=1.0)
         self.actor_mean = mlp(features, action_dim, out_std=0.01 * math.sqrt(2))
         self.actor_logstd = nn.Parameter(torch.full((1, action_dim), float(init_log_std)))
+        # 1 for the action's dims the env moves, 0 for those it ignores (set per stage by hold, not saved)
+        self.register_buffer("moved", torch.ones(1, action_dim), persistent=False)
+
+    def hold(self, dims: tuple[int, ...]) -> None:
+        """Leave ``dims`` of the action out (the env ignores them: the low-poly stage's rotation): they are 0, not
+        sampled, and not in the log-probability or the entropy, so their noise does not enter PPO's ratio."""
+        self.moved.fill_(1.0)
+        self.moved[0, list(dims)] = 0.0
 
     def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         x = self.state_norm(obs["state"])
@@ -434,16 +459,17 @@ class Agent(nn.Module):
         return self.critic(self.features(obs)).squeeze(-1)
 
     def act(self, obs: dict[str, torch.Tensor], deterministic: bool = False) -> torch.Tensor:
-        mean = self.actor_mean(self.features(obs))
-        return mean if deterministic else Normal(mean, self.actor_logstd.exp().expand_as(mean)).sample()
+        mean = self.actor_mean(self.features(obs)) * self.moved
+        return mean if deterministic else Normal(mean, self.actor_logstd.exp().expand_as(mean)).sample() * self.moved
 
     def get_action_and_value(self, obs: dict[str, torch.Tensor], action: torch.Tensor | None = None):
         x = self.features(obs)
-        mean = self.actor_mean(x)
+        mean = self.actor_mean(x) * self.moved
         dist = Normal(mean, self.actor_logstd.exp().expand_as(mean))
         if action is None:
-            action = dist.sample()
-        return action, dist.log_prob(action).sum(1), dist.entropy().sum(1), self.critic(x).squeeze(-1)
+            action = dist.sample() * self.moved
+        logprob = (dist.log_prob(action) * self.moved).sum(1)
+        return action, logprob, (dist.entropy() * self.moved).sum(1), self.critic(x).squeeze(-1)
 
 
 def make_agent(obs: dict[str, torch.Tensor], action_dim: int, init_log_std: float = 0.0) -> Agent:
@@ -828,6 +854,17 @@ def save_checkpoint(
         torch.save(state, tmp)
 
 
+def trained_env_id(ckpt: dict) -> str:
+    """The env id a checkpoint's policy was last trained in: its --env-id, or its curriculum stage (a checkpoint
+    saved as the curriculum moved on holds the stage before)."""
+    args, progress = ckpt["args"], ckpt["progress"]
+    if not args.get("curriculum"):
+        return args["env_id"]
+    return CURRICULUM[
+        progress["phase"] - int(progress["phase"] > 0 and progress["global_step"] == progress["phase_start_step"])
+    ]
+
+
 def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> dict:
     return torch.load(path, map_location=device, weights_only=True)
 
@@ -1001,6 +1038,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 ckpt = load_checkpoint(args.checkpoint, device)
                 check_policy_fits(ckpt["agent_config"], agent, args.checkpoint)
                 agent.load_state_dict(ckpt["agent"])
+                release(agent, trained_env_id(ckpt), env_id, args.released_log_std)
             demos = load_demos(args, env_id, agent.config["state_dim"], device) if args.bc_demos else None
             if resumed is None and demos is not None and args.bc_steps > 0:
                 bc = behaviour_clone(agent, args, demos)
@@ -1015,6 +1053,9 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             logprobs, rewards, dones, values = (
                 torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(4)
             )
+        agent.hold(held_action_dims(env_id, envs.action_dim))
+        if phase > 0 and progress["global_step"] == progress["phase_start_step"]:  # the stage's start (or its resume)
+            release(agent, stages[phase - 1], env_id, args.released_log_std)
         episode_return = torch.zeros(args.num_envs, device=device)
         episode_length = torch.zeros(args.num_envs, device=device)
         switch = False

@@ -1,10 +1,10 @@
 """Learning speed of the PPO baseline: evaluation success against env steps and wall time, per setting and seed.
 
     python benchmarks/learning.py [--settings low_poly high_poly curriculum] [--obs-modes state] [--seeds 1 2]
-        [--minutes 5] [--eval-freq 8192] [--out runs/learning]
+        [--minutes 5] [--steps N] [--eval-freq 8192] [--out runs/learning]
 
 Each run is ``baselines/ppo.py`` (its ``train``, in this process) with its defaults, stopped after ``--minutes`` of
-wall time (evaluations included), evaluating every ``--eval-freq`` env steps: deterministic episodes per target
+wall time (evaluations included) or ``--steps`` env steps, evaluating every ``--eval-freq`` env steps: deterministic episodes per target
 sector, success counted at the first terminal event. Settings:
 
 - ``low_poly``, ``high_poly``: ``CataractIncisionLowPoly-v1`` / ``CataractIncisionHighPoly-v1`` from scratch on the
@@ -19,13 +19,16 @@ sector, success counted at the first terminal event. Settings:
 - ``high_poly_teacher_starts``: the same, half the training episodes started from the teacher's recorded states
   (``--demo-starts``): ``baselines/study.py``'s pre-training;
 - ``curriculum``: low poly until its evaluation success reaches 0.8 or for 100k env steps, then high poly
-  (``--curriculum``), technique
-  reward.
+  (``--curriculum``), technique reward;
+- ``high_poly_starts``, ``curriculum_starts``: ``high_poly_technique`` and ``curriculum`` with half the high-poly
+  training episodes started from the teacher's recorded states (``--demo-starts``), no cloning: whether the
+  low-poly stage helps once high poly shows the whole incision.
 
 ``--obs-modes rgb`` runs the pixel variant (at ``--sensor-size``). Writes ``learning.csv`` (one row per evaluation:
 setting, obs mode, seed, env id, env steps, wall seconds, success, fail and timeout rates) and ``learning.png``
 (success against env steps and against wall time) into ``--out``, and prints, per run, the first wall time and
-env step at which evaluation success reached ``--target``. Run it on an otherwise idle machine: it measures time.
+env step at which evaluation success reached ``--target``, and the share of CPU time the host stole meanwhile (a
+shared virtual machine's load). Run it on an otherwise idle machine: it measures time.
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER, TECHNIQUE = "normalized_dense", "normalized_technique_dense"
 BC_SET = "temporal_right_handed-high_poly"  # the bundled set cloned by high_poly_bc
 TEACHER_SET = "teacher-high_poly"
+TEACHER_STARTS = (str(REPO / "demos" / f"{TEACHER_SET}.h5"),)  # --demo-starts: its recorded states
 # baselines/study.py's pre-training recipe (its FINE_TUNE_LR and cloning), on the teacher's set, without its starts
 TEACHER = dict(
     env_id="CataractIncisionHighPoly-v1",
@@ -72,8 +76,12 @@ SETTINGS = {
     "high_poly_technique": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE),
     "high_poly_bc": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE, bc=BC_SET),
     "high_poly_teacher": TEACHER,
-    "high_poly_teacher_starts": dict(TEACHER, demo_starts=(str(REPO / "demos" / f"{TEACHER_SET}.h5"),)),
+    "high_poly_teacher_starts": dict(TEACHER, demo_starts=TEACHER_STARTS),
     "curriculum": dict(curriculum=True, curriculum_steps=100_000, reward_mode=TECHNIQUE),
+    "high_poly_starts": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE, demo_starts=TEACHER_STARTS),
+    "curriculum_starts": dict(
+        curriculum=True, curriculum_steps=100_000, reward_mode=TECHNIQUE, demo_starts=TEACHER_STARTS
+    ),
 }
 
 
@@ -107,6 +115,22 @@ FIELDS = (
 )
 
 
+def cpu_times() -> list[int] | None:
+    """This machine's CPU time counters (Linux /proc/stat: user, nice, system, idle, iowait, irq, softirq, steal)."""
+    try:
+        return [int(x) for x in Path("/proc/stat").read_text().split("\n")[0].split()[1:9]]
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def steal_share(before: list[int] | None, after: list[int] | None) -> float | None:
+    """The share of CPU time the hypervisor gave to other machines between two readings (a shared host's load:
+    the run's wall time stretches by about 1 / (1 - steal))."""
+    if before is None or after is None or sum(after) == sum(before):
+        return None
+    return (after[7] - before[7]) / (sum(after) - sum(before))
+
+
 def run(setting: str, obs_mode: str, seed: int, a: argparse.Namespace) -> list[dict]:
     args = ppo.Args(
         exp_name=f"learning_{setting}_{obs_mode}",
@@ -115,7 +139,7 @@ def run(setting: str, obs_mode: str, seed: int, a: argparse.Namespace) -> list[d
         obs_mode=obs_mode,
         sensor_size=a.sensor_size,
         num_envs=a.workers,
-        total_timesteps=10**9,  # the wall-time budget ends the run
+        total_timesteps=a.steps or 10**9,  # else the wall-time budget ends the run
         max_train_minutes=a.setting_minutes.get(setting, a.minutes),
         eval_freq=a.eval_freq,
         num_eval_episodes=a.eval_episodes,
@@ -125,11 +149,13 @@ def run(setting: str, obs_mode: str, seed: int, a: argparse.Namespace) -> list[d
     )
     if SETTINGS[setting].get("bc"):
         args.bc_demos = (bc_demos(a.out, SETTINGS[setting]["bc"], args.observe_target),)
+    before = cpu_times()
     result = ppo.train(args)
+    steal = steal_share(before, cpu_times())
     key = dict(setting=setting, obs_mode=obs_mode, seed=seed)
     rows = [dict(key, kind="eval", **_row(e)) for e in result.evaluations]
     final = dict(step=result.global_step, env_id=result.env_id, elapsed_s=None, summary=result.final)
-    rows.append(dict(key, kind="eval", **_row(final), final=True))
+    rows.append(dict(key, kind="eval", **_row(final), final=True, cpu_steal=steal))
     rows += [dict(key, kind="train", **{k: t[k] for k in FIELDS if k in t}) for t in result.training]
     return rows
 
@@ -190,6 +216,9 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[1])
     parser.add_argument("--minutes", type=float, default=5.0, help="wall-time budget of each run")
     parser.add_argument(
+        "--steps", type=int, help="env-step budget of each run as well (the first reached ends it): on a loaded host"
+    )
+    parser.add_argument(
         "--setting-minutes", nargs="*", default=[], metavar="SETTING=MIN", help="budgets of some settings' runs"
     )
     parser.add_argument("--eval-freq", type=int, default=8192, help="env steps between evaluations")
@@ -207,8 +236,8 @@ def main() -> None:
     if a.from_csv is not None:
         a.out.mkdir(parents=True, exist_ok=True)
         return report(read_csv(a.from_csv), a.out, a.target)
-    if a.minutes <= 0 or a.eval_freq < 1 or a.workers < 1:
-        parser.error("--minutes must be positive, --eval-freq and --workers at least 1")
+    if a.minutes <= 0 or a.eval_freq < 1 or a.workers < 1 or (a.steps is not None and a.steps < 1):
+        parser.error("--minutes must be positive, --steps, --eval-freq and --workers at least 1")
     budgets = {}
     for item in a.setting_minutes:
         name, _, value = item.partition("=")
@@ -229,7 +258,7 @@ def main() -> None:
             for seed in a.seeds:
                 rows += run(setting, obs_mode, seed, a)
                 with atomic_path(a.out / "learning.csv") as tmp, open(tmp, "w", newline="") as f:  # after every run
-                    w = csv.DictWriter(f, fieldnames=FIELDS + ("final",), extrasaction="ignore")
+                    w = csv.DictWriter(f, fieldnames=FIELDS + ("final", "cpu_steal"), extrasaction="ignore")
                     w.writeheader()
                     w.writerows(rows)
     report(rows, a.out, a.target)
@@ -241,8 +270,8 @@ def read_csv(path: Path) -> list[dict]:
         rows = list(csv.DictReader(f))
     for r in rows:
         r["seed"], r["step"] = int(r["seed"]), int(r["step"])
-        for key in ("elapsed_s", "success_rate", "fail_rate", "timeout_rate"):
-            r[key] = float(r[key]) if r[key] not in ("", "None") else None
+        for key in ("elapsed_s", "success_rate", "fail_rate", "timeout_rate", "cpu_steal"):
+            r[key] = float(r[key]) if r.get(key) not in ("", "None", None) else None
         r["final"] = r.get("final") == "True"
     return rows
 
@@ -252,8 +281,8 @@ def report(rows: list[dict], out: Path, target: float) -> None:
     plot(rows, out / "learning.png")
     lines = [
         f"| setting | obs | seed | env steps | wall min | best eval | final eval | sampled, last 10 rollouts | "
-        f"first eval >= {target} | first sampled rollout >= {target} |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        f"first eval >= {target} | first sampled rollout >= {target} | CPU steal |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for key in sorted({(r["setting"], r["obs_mode"], r["seed"]) for r in rows}):
         mine = [r for r in rows if (r["setting"], r["obs_mode"], r["seed"]) == key]
@@ -266,7 +295,8 @@ def report(rows: list[dict], out: Path, target: float) -> None:
         minutes = max((r["elapsed_s"] for r in mine if r["elapsed_s"] is not None), default=0.0) / 60
         cells = [*key, f"{final['step'] / 1000:.0f}k", f"{minutes:.1f}", f"{best:.2f}"]
         cells += [f"{final['success_rate']:.2f} (fail {final['fail_rate']:.2f})", f"{late:.2f}"]
-        cells += [first_hit(evals, target), first_hit(train, target)]
+        steal = final.get("cpu_steal")
+        cells += [first_hit(evals, target), first_hit(train, target), "-" if steal is None else f"{steal:.2f}"]
         lines.append("| " + " | ".join(map(str, cells)) + " |")
     table = "\n".join(lines) + "\n"
     with atomic_path(out / "learning.md") as tmp:

@@ -245,6 +245,15 @@ def test_fine_tuning_starts_from_the_checkpoints_policy(state_run, runs):
     assert float(ppo.train(again).agent.state_norm.count) == pytest.approx(count)
 
 
+def test_a_low_poly_checkpoint_fine_tunes_in_high_poly_with_its_rotation_released(state_run, runs):
+    _, source = state_run
+    ckpt = ppo.load_checkpoint(source.run_dir / "final.pt")
+    args = tiny(runs / "to_high", env_id=HIGH, checkpoint=str(source.run_dir / "final.pt"), learning_rate=0.0)
+    log_std = ppo.train(args).agent.actor_logstd.detach()[0]
+    assert torch.equal(log_std[:3], ckpt["agent"]["actor_logstd"][0, :3])
+    assert log_std[3:].tolist() == [args.released_log_std] * 3
+
+
 @pytest.fixture(scope="module")
 def curriculum_run(runs):
     """Threshold 0: the first evaluation (at 32 steps) moves the curriculum on; 64 more steps in high poly."""
@@ -259,6 +268,16 @@ def test_the_curriculum_switches_after_the_first_evaluation(curriculum_run):
     # One optimizer throughout: its step count runs on across the switch.
     assert result.optimizer_steps == updates(args, 96) == adam_step(result.optimizer)
     assert ppo.load_checkpoint(result.run_dir / "ckpt_32.pt")["progress"]["phase"] == 1
+    # Low poly held the rotation: its policy never sampled it, and enters high poly turning little.
+    held = ppo.load_checkpoint(result.run_dir / "ckpt_32.pt")["agent"]["actor_logstd"][0]
+    assert torch.equal(held[3:], torch.full((3,), args.init_log_std))
+    log_std = result.agent.actor_logstd.detach()[0]
+    assert log_std[3:].tolist() == pytest.approx([args.released_log_std] * 3, abs=0.01)
+    assert log_std[:3].tolist() == pytest.approx([args.init_log_std] * 3, abs=0.01)
+    assert result.agent.moved.tolist() == [[1.0] * 6]
+    # A checkpoint saved as the stage moved on was trained in the stage before.
+    assert ppo.trained_env_id(ppo.load_checkpoint(result.run_dir / "ckpt_32.pt")) == LOW
+    assert ppo.trained_env_id(ppo.load_checkpoint(result.run_dir / "final.pt")) == HIGH
     assert json.loads((result.run_dir / "final_eval.json").read_text())["env_id"] == HIGH
     assert_finite_losses(result)
     assert_round_trip(result)
@@ -278,6 +297,23 @@ def test_resume_continues_the_run(curriculum_run):
     assert result.optimizer_steps == updates(args, 128) == adam_step(result.optimizer)
     assert_finite_losses(result)
     assert_round_trip(result)
+
+
+def test_held_action_dims_are_neither_sampled_nor_in_the_log_probability():
+    assert ppo.held_action_dims(LOW, 6) == (3, 4, 5) and ppo.held_action_dims(HIGH, 6) == ()
+    torch.manual_seed(0)
+    agent = ppo.Agent(state_dim=4, action_dim=6)
+    agent.hold((3, 4, 5))
+    obs = dict(state=torch.randn(8, 4))
+    action, logprob, entropy, _ = agent.get_action_and_value(obs)
+    assert torch.equal(action[:, 3:], torch.zeros(8, 3)) and bool((action[:, :3] != 0).all())
+    assert torch.equal(agent.act(obs)[:, 3:], torch.zeros(8, 3))
+    other = action.clone()
+    other[:, 3:] = torch.randn(8, 3)  # what the env ignores does not change the policy's probability
+    assert torch.equal(agent.get_action_and_value(obs, other)[1], logprob)
+    assert entropy.tolist() == pytest.approx([3 * 0.5 * math.log(2 * math.pi * math.e)] * 8)
+    agent.hold(())
+    assert agent.get_action_and_value(obs, other)[1].ne(logprob).all()
 
 
 # ------------------------------------------------------------------------------------------------------ warm start
@@ -459,8 +495,8 @@ def test_a_checkpoint_of_other_shapes_is_refused(state_run, tmp_path):
 # ------------------------------------------------------------------------------------------------------ learning
 def test_ppo_learns_the_low_poly_stage_well_above_random(tmp_path):
     """24k env steps (about 1.5 minutes here) on the technique reward: the sampled policy's episodes succeed far
-    more often than at the start, when it acts at random. Seed 2: of the four seeds benchmarked (README), seed 1
-    never enters the eye (0.00 at 5 minutes; the others 0.97-1.00)."""
+    more often than at the start, when it acts at random. Seed 2: of the four seeds benchmarked (README), the
+    sampled policy succeeds in most episodes by 24k env steps in two (seeds 2 and 4; 0.1-0.2 in seeds 1 and 3)."""
     args = ppo.Args(
         seed=2,
         runs_dir=str(tmp_path),
