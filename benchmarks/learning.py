@@ -184,8 +184,9 @@ def plot(rows: list[dict], path: Path) -> None:
     runs = sorted({(r["setting"], r["obs_mode"], r["seed"]) for r in rows})
     settings = sorted({key[:2] for key in runs})  # one colour per setting, one marker per seed
     seeds = sorted({key[2] for key in runs})
+    palette = plt.get_cmap("tab10" if len(settings) <= 10 else "tab20")  # distinct colours past ten settings
     for key in runs:
-        colour, marker = f"C{settings.index(key[:2]) % 10}", "o^sDvP*X"[seeds.index(key[2]) % 8]
+        colour, marker = palette(settings.index(key[:2])), "o^sDvP*X"[seeds.index(key[2]) % 8]
         for kind, style in (("eval", "-"), ("train", ":")):
             mine = [r for r in rows if (r["setting"], r["obs_mode"], r["seed"]) == key and r["kind"] == kind]
             mine = [r for r in mine if not r.get("final")]
