@@ -4,8 +4,8 @@
         [--minutes 5] [--steps N] [--eval-freq 8192] [--out runs/learning]
 
 Each run is ``baselines/ppo.py`` (its ``train``, in this process) with its defaults, stopped after ``--minutes`` of
-wall time (evaluations included) or ``--steps`` env steps, evaluating every ``--eval-freq`` env steps: deterministic episodes per target
-sector, success counted at the first terminal event. Settings:
+wall time (evaluations included) or ``--steps`` env steps, evaluating every ``--eval-freq`` env steps: deterministic
+episodes per target sector, success counted at the first terminal event. Settings:
 
 - ``low_poly``, ``high_poly``: ``CataractIncisionLowPoly-v1`` / ``CataractIncisionHighPoly-v1`` from scratch on the
   paper's reward (``normalized_dense``);
