@@ -54,6 +54,7 @@ START_ROLL_RAD = math.radians(10.0)
 # and a policy's noise, not its mean action, learned to cut its way in from there (benchmarks/RESULTS.md).
 START_HELD_HEADING_RAD = math.radians(30.0)
 EDGE_SAMPLES_PER_EDGE = 9
+HELD_ROTATION = slice(3, 6)  # the part of a pd_ee_delta_pose action that ``hold_rotation`` zeroes: its rotation
 
 
 @register_env("CataractScene-v1", max_episode_steps=200)
@@ -325,7 +326,7 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
     def step(self, action):
         if self.hold_rotation and action is not None:
             action = torch.as_tensor(action).clone()
-            action[..., 3:] = 0  # (the shape is checked on: a wrong one still gets its error)
+            action[..., HELD_ROTATION] = 0  # (the shape is checked on: a wrong one still gets its error)
         return self._holding_tool_reading(super().step, action)
 
     def _holding_tool_reading(self, call, *args, **kwargs):
