@@ -43,12 +43,11 @@ from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from mani_skill_cataract.agents.keratome import CONTROL_MODES
+from mani_skill_cataract.agents.keratome import CONTROL_MODES, POSE_ROTATION
 from mani_skill_cataract.demos.dataset import DemoTransitions
 from mani_skill_cataract.demos.files import DemoSetError, atomic_path, write_json
 from mani_skill_cataract.demos.record import SUMMARY_KEYS
 from mani_skill_cataract.demos.starts import DemoStarts, check_fraction, recorded_stage
-from mani_skill_cataract.envs.cataract_scene import HELD_ROTATION
 from mani_skill_cataract.incision import SECTOR_NAMES
 
 PLUGIN = "mani_skill_cataract"
@@ -258,7 +257,7 @@ def env_stage(env_id: str) -> str:
 def held_action_dims(env_id: str, action_dim: int) -> tuple[int, ...]:
     """The action's dims ``env_id`` ignores: with ``hold_rotation``, ``pd_ee_delta_pose``'s rotation (its last three)."""
     held = gym.spec(env_id.split(":")[-1]).kwargs.get("hold_rotation")
-    return tuple(range(action_dim)[HELD_ROTATION]) if held else ()
+    return tuple(range(action_dim)[POSE_ROTATION]) if held else ()
 
 
 def release(agent: Agent, held_in: str, moved_in: str, log_std: float) -> None:

@@ -81,8 +81,7 @@ class Budget:
 
 
 # Pre-training for 262k env steps: where the recipe's evaluation first reached 0.92 (benchmarks/learning.py's
-# high_poly_teacher_starts); 20k left the adapted agents completing a third to a half of their incisions. The whole
-# laptop study took 41 minutes on 2 cores.
+# high_poly_teacher_starts): the adapted agents start from it and complete their incisions no better than it does.
 LAPTOP = Budget(surgeons=("right_2", "left_2"), seeds=(1,), pretrain_steps=262_144, adapt_steps=20_480, eval_episodes=2)
 FULL = Budget(
     surgeons=tuple(SECTOR_NAMES), seeds=(1, 2, 3), pretrain_steps=1_000_000, adapt_steps=300_000, eval_episodes=10

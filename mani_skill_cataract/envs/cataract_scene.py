@@ -25,7 +25,13 @@ from mani_skill.utils import sapien_utils
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
-from mani_skill_cataract.agents.keratome import CONTROL_MODES, Keratome, keratome_uid_for_width, keratome_width_for_uid
+from mani_skill_cataract.agents.keratome import (
+    CONTROL_MODES,
+    POSE_ROTATION,
+    Keratome,
+    keratome_uid_for_width,
+    keratome_width_for_uid,
+)
 from mani_skill_cataract.anatomy import Eye, EyeParams
 from mani_skill_cataract.anatomy.geometry import sample_eye_params
 from mani_skill_cataract.anatomy.meshes import STAGES
@@ -54,7 +60,6 @@ START_ROLL_RAD = math.radians(10.0)
 # and a policy's noise, not its mean action, learned to cut its way in from there (benchmarks/RESULTS.md).
 START_HELD_HEADING_RAD = math.radians(30.0)
 EDGE_SAMPLES_PER_EDGE = 9
-HELD_ROTATION = slice(3, 6)  # the part of a pd_ee_delta_pose action that ``hold_rotation`` zeroes: its rotation
 
 
 @register_env("CataractScene-v1", max_episode_steps=200)
@@ -326,7 +331,7 @@ class CataractSceneEnv(BaseEnvFixes, BaseEnv):
     def step(self, action):
         if self.hold_rotation and action is not None:
             action = torch.as_tensor(action).clone()
-            action[..., HELD_ROTATION] = 0  # (the shape is checked on: a wrong one still gets its error)
+            action[..., POSE_ROTATION] = 0  # (the shape is checked on: a wrong one still gets its error)
         return self._holding_tool_reading(super().step, action)
 
     def _holding_tool_reading(self, call, *args, **kwargs):

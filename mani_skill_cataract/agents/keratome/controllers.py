@@ -44,6 +44,8 @@ from mani_skill.utils.structs.types import Array
 from mani_skill_cataract.rotations import euler_zyx_to_matrix, quat_to_matrices, rotation_vector_to_quaternion
 
 _TWO_PI = 2 * math.pi
+# The parts of a pd_ee_delta_pose action (KeratomeEEPoseController): the tip's translation, then a rotation vector.
+POSE_TRANSLATION, POSE_ROTATION = slice(0, 3), slice(3, 6)
 
 
 # ----------------------------------------------------------------------------------------------------------- #
@@ -181,15 +183,16 @@ class KeratomeEEPoseController(_FloatingChainIK, PDEEPoseController):
     config: "KeratomeEEPoseControllerConfig"
 
     def _clip_and_scale_action(self, action):
-        pos = gym_utils.clip_and_scale_action(action[:, :3], self.action_space_low[:3], self.action_space_high[:3])
-        rot = action[:, 3:]
+        t, r = POSE_TRANSLATION, POSE_ROTATION
+        pos = gym_utils.clip_and_scale_action(action[:, t], self.action_space_low[t], self.action_space_high[t])
+        rot = action[:, r]
         norm = torch.linalg.norm(rot, dim=1, keepdim=True)
         rot = rot / torch.clamp(norm, min=1.0)
         # Scale by the upper bound: ManiSkill scales by rot_lower (negative), so +1 would turn the negative way.
-        return torch.hstack([pos, rot * self.action_space_high[3:]])
+        return torch.hstack([pos, rot * self.action_space_high[r]])
 
     def _split_delta(self, action):
-        return action[:, :3], action[:, 3:6]
+        return action[:, POSE_TRANSLATION], action[:, POSE_ROTATION]
 
 
 class KeratomeAffineController(KeratomeEEPoseController):
@@ -260,7 +263,7 @@ def install_replay_conversion_fix() -> None:
         action = original(controller, delta_pose, pos_only=pos_only)
         if isinstance(controller, KeratomeEEPoseController) and not pos_only:
             action = np.array(action, copy=True)
-            action[3:] = -action[3:]
+            action[POSE_ROTATION] = -action[POSE_ROTATION]
         return action
 
     delta_pose_to_pd_ee_delta._keratome_fix = True
