@@ -15,9 +15,9 @@ fine-tuning and resuming; ``train(args, reward_model)`` learns from a learned re
     tensorboard --logdir runs
 
 Autoreset: gymnasium 1.x vector envs default to next-step autoreset (the step after an episode's end returns the
-reset observation with a zero reward and ignores the action), while ManiSkill's GPU ``ManiSkillVectorEnv`` always
-resets in the same step and hands over the final observation. The CPU vector envs are asked for same-step autoreset
-too, so both backends give the learner one convention: every stored transition is real, and a time-limit
+reset observation with a zero reward and ignores the action), while ManiSkill's ``ManiSkillVectorEnv`` (a GPU's
+batch, or one env on the CPU) always resets in the same step and hands over the final observation. The CPU workers'
+vector env is asked for same-step autoreset too, so both give the learner one convention: every stored transition is real, and a time-limit
 truncation bootstraps from the final observation's value (:func:`compute_gae`).
 """
 
@@ -36,7 +36,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import tyro
-from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 from torch.distributions.normal import Normal
@@ -114,7 +114,7 @@ class Args:
     sim_backend: Literal["physx_cpu", "physx_cuda"] = "physx_cpu"
     """physx_cpu: one env per worker process; physx_cuda: ManiSkill's batched GPU simulation"""
     num_envs: int = 2
-    """parallel training envs: CPU worker processes (1: in this process) or GPU sub-scenes"""
+    """parallel training envs: CPU worker processes (1: one batched env in this process) or GPU sub-scenes"""
     num_eval_envs: int = 8
     """parallel evaluation envs on the GPU (the CPU evaluates one episode at a time)"""
 
@@ -287,17 +287,18 @@ class TrainEnvs:
     """The training envs of either backend behind one interface: torch actions in, torch observations out on the
     learner's device, same-step autoreset.
 
-    CPU (``physx_cpu``): ``num_envs`` worker processes, gymnasium's ``AsyncVectorEnv`` (forkserver) over
-    ``CPUGymWrapper`` envs, or one env in this process (``SyncVectorEnv``) for ``num_envs=1``. GPU (``physx_cuda``):
-    one batched ManiSkill env in ``ManiSkillVectorEnv``.
+    Batched: one ManiSkill env of ``num_envs`` sub-scenes in ``ManiSkillVectorEnv`` (``physx_cuda``), or of one
+    env in this process on the CPU (``num_envs=1``, as ManiSkill's own ppo.py runs there), so the GPU's code path
+    also runs, and is tested, on a machine without one. CPU workers (``physx_cpu``, ``num_envs`` > 1): gymnasium's
+    ``AsyncVectorEnv`` (forkserver) over ``CPUGymWrapper`` envs, one per process.
     """
 
     def __init__(self, args: Args, env_id: str, device: torch.device):
         self.args, self.device, self.num_envs = args, device, args.num_envs
         kwargs = env_kwargs(args)
-        self.gpu = args.sim_backend == "physx_cuda"
+        self.batched = args.sim_backend == "physx_cuda" or args.num_envs == 1
         starts = stage_demo_starts(args, env_id)
-        if self.gpu:
+        if self.batched:
             env = gym.make(qualified(env_id), num_envs=args.num_envs, **kwargs)
             env = DemoStarts(env, starts, args.demo_start_fraction) if starts else env
             self.envs = ManiSkillVectorEnv(env, args.num_envs, ignore_terminations=False, record_metrics=False)
@@ -305,11 +306,8 @@ class TrainEnvs:
             fns = [
                 _cpu_env_fn(qualified(env_id), kwargs, starts, args.demo_start_fraction) for _ in range(args.num_envs)
             ]
-            if args.num_envs == 1:
-                self.envs = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
-            else:
-                self.envs = AsyncVectorEnv(fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
-        assert self.envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP, "compute_gae assumes same-step resets"
+            self.envs = AsyncVectorEnv(fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
+            assert self.envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP, "compute_gae: same-step resets"
         space = self.envs.single_action_space
         self.low = torch.as_tensor(space.low, device=device)
         self.high = torch.as_tensor(space.high, device=device)
@@ -322,7 +320,7 @@ class TrainEnvs:
     def step(self, action: torch.Tensor):
         """(obs, reward, terminated, truncated, finished or None); obs of an env that just ended is its reset one."""
         action = torch.clamp(action, self.low, self.high)
-        if self.gpu:
+        if self.batched:
             obs, reward, terminated, truncated, infos = self.envs.step(action.to(self.envs.device))
         else:
             obs, reward, terminated, truncated, infos = self.envs.step(action.cpu().numpy())
@@ -336,7 +334,7 @@ class TrainEnvs:
         return policy_obs(obs, self.args, self.device), reward, terminated, truncated, finished
 
     def _finished(self, infos: dict, done: torch.Tensor) -> Finished:
-        if self.gpu:
+        if self.batched:
             mask = done.to(infos["_final_info"].device)
             final_obs = _index_tree(infos["final_observation"], mask)
             info = {
@@ -1266,7 +1264,10 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
         args=asdict(args),
     )
     write_json(run_dir / "final_eval.json", report)
-    workers = f"{args.num_envs} CPU worker(s)" if args.sim_backend == "physx_cpu" else f"{args.num_envs} GPU envs"
+    if args.sim_backend == "physx_cuda":
+        workers = f"{args.num_envs} GPU envs"
+    else:
+        workers = "1 CPU env in this process" if args.num_envs == 1 else f"{args.num_envs} CPU workers"
     print(f"final evaluation ({env_id}, {final['episodes']} episodes): {json.dumps(final, indent=2)}")
     print(f"SPS: {sps:.1f} env steps/s of training (rollouts and updates, without evaluation), {workers}")
     return RunResult(

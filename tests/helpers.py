@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
+
+BASELINES = Path(__file__).resolve().parents[1] / "baselines"
 
 TILT = 0.44  # rad: the blade's plane about 25 deg from the iris plane
 INTO = np.array([-math.cos(TILT), 0.0, -math.sin(TILT), 0.0, 0.0, 0.0], dtype=np.float32)  # along the blade
@@ -18,3 +23,14 @@ def start_at_temporal_limbus(env) -> None:
     x = float(g.r_l[0]) + 0.3e-3
     z = float(g.z_ca[0] + torch.sqrt(g.R_a**2 - (g.r_l[0] - 0.5e-3) ** 2)) + 0.3e-3
     u.agent.robot.set_qpos(torch.tensor([[x, 0.0, z, math.pi, TILT, 0.0]]))
+
+
+def load_baseline(name: str):
+    """``baselines/<name>.py`` as the module ``name`` (the baselines are scripts, not a package)."""
+    if name in sys.modules:  # gail.py and study.py import ppo themselves: one copy of each
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, BASELINES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses resolve the module's annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module

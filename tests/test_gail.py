@@ -2,29 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
+from helpers import load_baseline
 
 from mani_skill_cataract.demos.files import DemoSetError
 
-BASELINES = Path(__file__).resolve().parents[1] / "baselines"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, BASELINES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
-
-
-gail = _load("gail")
+gail = load_baseline("gail")
 ppo = gail.ppo
 
 

@@ -1,14 +1,39 @@
-"""GPU simulation and rendering (skipped without CUDA; benchmarks/gpu_check.py adds images and throughput)."""
+"""GPU simulation, rendering and the baselines' batched path (skipped without CUDA; benchmarks/gpu_check.py adds
+images and throughput)."""
 
 from __future__ import annotations
+
+import math
+from pathlib import Path
 
 import gymnasium as gym
 import pytest
 import torch
+from helpers import load_baseline
 
 import mani_skill_cataract  # noqa: F401
 from mani_skill_cataract.anatomy import EyeParams, build_geometry, tissue_at
 from mani_skill_cataract.surgeons import ReferenceSurgeon
+
+ppo = load_baseline("ppo")
+gail = load_baseline("gail")
+LOW, HIGH = ppo.CURRICULUM
+RIGHT_2_HIGH = str(Path(__file__).resolve().parents[1] / "demos" / "right_2-high_poly.h5")
+# 16 sub-scenes, 16-step episodes and rollouts: 256 env steps a rollout; 4 evaluation sub-scenes.
+GPU_RUN = dict(
+    sim_backend="physx_cuda",
+    num_envs=16,
+    num_steps=16,
+    num_minibatches=2,
+    update_epochs=2,
+    target_kl=None,
+    max_episode_steps=16,
+    num_eval_envs=4,
+    num_eval_episodes=2,
+    final_eval_episodes=1,
+    eval_freq=256,
+    total_timesteps=512,
+)
 
 pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")]
 
@@ -55,3 +80,36 @@ def test_tissue_labels_agree_between_cpu_and_cuda():
     cpu = tissue_at(build_geometry(p), pts)
     gpu = tissue_at(build_geometry(p, device="cuda"), pts.cuda()).cpu()
     assert (cpu != gpu).float().mean() < 1e-4  # float32 rounding exactly at boundaries only
+
+
+def assert_trained_on_the_gpu(result, steps: int) -> None:
+    assert result.global_step == steps
+    assert next(result.agent.parameters()).device.type == "cuda"
+    for row in result.losses:
+        assert all(math.isfinite(row[k]) for k in ("policy_loss", "value_loss", "entropy", "approx_kl")), row
+    assert result.final["episodes"] == 6  # one per sector, from 4 evaluation sub-scenes
+    loaded = ppo.load_agent(result.run_dir / "final.pt")
+    trained = result.agent.state_dict()
+    assert all(torch.equal(v.cpu(), trained[k].cpu()) for k, v in loaded.state_dict().items())
+
+
+def test_ppo_trains_on_the_batched_gpu_env_with_demonstration_starts(tmp_path):
+    """High poly, half the episodes started from recorded states: DemoStarts on the GPU's partial resets."""
+    args = ppo.Args(runs_dir=str(tmp_path), env_id=HIGH, demo_starts=(RIGHT_2_HIGH,), **GPU_RUN)
+    result = ppo.train(args)
+    assert_trained_on_the_gpu(result, 512)
+    assert [e["step"] for e in result.evaluations] == [256, 512]
+
+
+def test_the_curriculum_switches_stages_on_the_gpu(tmp_path):
+    args = ppo.Args(runs_dir=str(tmp_path), curriculum=True, curriculum_threshold=0.0, **GPU_RUN)
+    result = ppo.train(args)
+    assert_trained_on_the_gpu(result, 512)
+    assert [(e["step"], e["env_id"]) for e in result.evaluations] == [(256, LOW), (512, HIGH)]
+
+
+def test_gail_adapts_on_the_batched_gpu_env(surgeon_set, tmp_path):
+    args = gail.Args(demos=str(surgeon_set), agent="HighAdapt", runs_dir=str(tmp_path), **GPU_RUN)
+    result = gail.train(args)
+    assert_trained_on_the_gpu(result, 512)
+    assert set(ppo.load_checkpoint(result.run_dir / "final.pt")["reward_model"]) == {"disc", "optimizer"}

@@ -3,33 +3,21 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import load_baseline
 
 from mani_skill_cataract.demos.dataset import DemoTransitions
 from mani_skill_cataract.demos.files import DemoSetError
 from mani_skill_cataract.demos.record import SUMMARY_KEYS
 
 REPO = Path(__file__).resolve().parents[1]
-PPO_PATH = REPO / "baselines" / "ppo.py"
-
-
-def _load_ppo():
-    spec = importlib.util.spec_from_file_location("baselines_ppo", PPO_PATH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
-
-
-ppo = _load_ppo()
+ppo = load_baseline("ppo")
 LOW, HIGH = ppo.CURRICULUM
 # Tiny runs: 16-step episodes, 32-step rollouts, one evaluation episode per sector.
 TINY = dict(
@@ -169,6 +157,43 @@ def test_gae_bootstraps_a_truncation_but_not_a_termination():
     assert adv[0, 0] == pytest.approx(1.0 + gamma * 2.0 - 0.5 + gamma * lam * d1)
     assert adv[0, 1] == pytest.approx(1.0 - 0.5)  # no bootstrap, and the next episode's advantage is cut off
     assert adv[1, 1] == pytest.approx(0.0 + gamma * 3.0 - 2.0)
+
+
+def _trajectory(num_envs: int) -> list:
+    """Env 0's observations, rewards, ends and final info over 4 steps of a 3-step time limit (an autoreset)."""
+    envs = ppo.TrainEnvs(ppo.Args(num_envs=num_envs, max_episode_steps=3), HIGH, torch.device("cpu"))
+    try:
+        kind = type(envs.envs).__name__
+        steps = [(kind, envs.reset(seed=3)["state"][0])]
+        action = torch.zeros(num_envs, envs.action_dim)
+        action[:, 0], action[:, 2] = 0.5, -1.0  # toward the eye, so the steps differ
+        for _ in range(4):
+            obs, reward, terminated, truncated, finished = envs.step(action)
+            end = None
+            if finished is not None:
+                end = finished.obs["state"][0], {k: np.asarray(v[0], dtype=float) for k, v in finished.info.items()}
+            steps.append((obs["state"][0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), end))
+        return steps
+    finally:
+        envs.close()
+
+
+def test_the_batched_env_and_the_cpu_workers_run_the_same_episodes():
+    """One env runs through ManiSkillVectorEnv, the GPU's code path; two through CPU worker processes. On the same
+    seed, env 0 sees the same observations and rewards, the time limit ends its episode at step 3 in both, with the
+    same final observation and info, and the next episode starts the same."""
+    batched, workers = _trajectory(1), _trajectory(2)
+    assert (batched[0][0], workers[0][0]) == ("ManiSkillVectorEnv", "AsyncVectorEnv")
+    assert torch.equal(batched[0][1], workers[0][1])
+    for step, (one, two) in enumerate(zip(batched[1:], workers[1:]), start=1):
+        assert torch.equal(one[0], two[0]), step
+        assert one[1:4] == two[1:4] == (pytest.approx(two[1]), False, step == 3), step
+        assert (one[4] is None, two[4] is None) == (step != 3, step != 3), step
+    (final_obs, info), (final_obs_workers, info_workers) = batched[3][4], workers[3][4]
+    assert torch.equal(final_obs, final_obs_workers) and not torch.equal(final_obs, batched[3][0])  # not the reset obs
+    assert info.keys() == info_workers.keys() >= {"success", "fail", "elapsed_steps", "sector", "technique_blunt_tear"}
+    assert all(np.allclose(info[k], info_workers[k], rtol=1e-6, atol=0) for k in info), info
+    assert info["elapsed_steps"] == 3
 
 
 # ------------------------------------------------------------------------------------------------------ smoke runs
