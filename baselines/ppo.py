@@ -161,7 +161,8 @@ class Args:
     """warm start: clone these demonstration sets (trajectory .h5 with state observations, pd_ee_delta_pose actions
     and rewards in --reward-mode: python -m mani_skill_cataract.demos convert demos/<set>.h5 --control-mode
     pd_ee_delta_pose --obs-mode state --reward-mode <mode>) before PPO: the policy's mean on their actions, the
-    critic on their discounted returns"""
+    critic on their discounted returns. With --curriculum, each stage clones (at its start) the sets recorded in it,
+    and its cloning term (--bc-coef) uses those"""
     bc_steps: int = 3000
     """gradient steps (minibatches of 256) of the warm start"""
     bc_learning_rate: float | None = None
@@ -268,10 +269,10 @@ def release(agent: Agent, held_in: str, moved_in: str, log_std: float) -> None:
         agent.actor_logstd[0, dims] = log_std
 
 
-def stage_demo_starts(args: Args, env_id: str) -> tuple[str, ...]:
-    """The --demo-starts sets recorded in ``env_id``'s stage (with --curriculum, the other stage gets none)."""
+def stage_sets(paths: tuple[str, ...], env_id: str) -> tuple[str, ...]:
+    """The demonstration sets of ``paths`` recorded in ``env_id``'s stage (with --curriculum, each stage its own)."""
     stage = env_stage(env_id)
-    return tuple(s for s in args.demo_starts if recorded_stage(s) == stage)
+    return tuple(s for s in paths if recorded_stage(s) == stage)
 
 
 @dataclass
@@ -297,7 +298,7 @@ class TrainEnvs:
         self.args, self.device, self.num_envs = args, device, args.num_envs
         kwargs = env_kwargs(args)
         self.batched = args.sim_backend == "physx_cuda" or args.num_envs == 1
-        starts = stage_demo_starts(args, env_id)
+        starts = stage_sets(args.demo_starts, env_id)
         if self.batched:
             env = gym.make(qualified(env_id), num_envs=args.num_envs, **kwargs)
             env = DemoStarts(env, starts, args.demo_start_fraction) if starts else env
@@ -491,13 +492,16 @@ class Demos:
         return self.obs[mb], self.actions[mb], self.returns[mb]
 
 
-def load_demos(args: Args, env_id: str, state_dim: int, device: torch.device) -> Demos:
-    """``args.bc_demos``, checked against the run: state observations of ``state_dim`` numbers, rewards in
-    ``--reward-mode``."""
+def load_demos(args: Args, env_id: str, state_dim: int, device: torch.device) -> Demos | None:
+    """The ``args.bc_demos`` sets recorded in ``env_id``'s stage (None if there are none), checked against the run:
+    state observations of ``state_dim`` numbers, rewards in ``--reward-mode``."""
     if args.obs_mode != "state":
         raise ValueError(f"--bc-demos needs --obs-mode state (got {args.obs_mode!r}): the sets hold state observations")
-    sets = [DemoTransitions(path, "state", "pd_ee_delta_pose", device=device) for path in args.bc_demos]
-    for path, data in zip(args.bc_demos, sets):
+    paths = stage_sets(args.bc_demos, env_id)
+    if not paths:
+        return None
+    sets = [DemoTransitions(path, "state", "pd_ee_delta_pose", device=device) for path in paths]
+    for path, data in zip(paths, sets):
         if data.reward_mode != args.reward_mode:
             raise DemoSetError(
                 f"{path}: its rewards are {data.reward_mode!r}, not --reward-mode {args.reward_mode}; convert the "
@@ -929,14 +933,12 @@ def check_args(args: Args) -> None:
         raise ValueError("--choose-target with --demo-starts is not accepted: a recorded state is in its own sector")
     if not 0 <= args.target_explore <= 1:
         raise ValueError(f"--target-explore {args.target_explore} is not accepted: give a share in [0, 1]")
-    if args.demo_starts:
-        stages = {env_stage(e) for e in (CURRICULUM if args.curriculum else (args.env_id,))}
-        for path in args.demo_starts:
+    stages = {env_stage(e) for e in (CURRICULUM if args.curriculum else (args.env_id,))}
+    for flag, paths in (("--demo-starts", args.demo_starts), ("--bc-demos", args.bc_demos)):
+        for path in paths:
             recorded = recorded_stage(path)
             if recorded not in stages:
-                raise ValueError(
-                    f"--demo-starts {path}: recorded in stage {recorded!r}; this run trains {sorted(stages)}"
-                )
+                raise ValueError(f"{flag} {path}: recorded in stage {recorded!r}; this run trains {sorted(stages)}")
 
 
 def check_policy_fits(config: dict, agent: Agent, path: str) -> None:
@@ -980,7 +982,9 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             optimizer_steps=0,
             # decided once per run, so that a resumed run (no --checkpoint then) keeps it
             frozen_norm=(
-                args.freeze_state_norm if args.freeze_state_norm is not None else bool(args.bc_demos or args.checkpoint)
+                args.freeze_state_norm
+                if args.freeze_state_norm is not None
+                else bool(stage_sets(args.bc_demos, stages[0]) or args.checkpoint)
             ),
         )
         run_dir = Path(args.run_dir) if args.run_dir is not None else Path(args.runs_dir) / run_name
@@ -1038,13 +1042,6 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 check_policy_fits(ckpt["agent_config"], agent, args.checkpoint)
                 agent.load_state_dict(ckpt["agent"])
                 release(agent, trained_env_id(ckpt), env_id, args.released_log_std)
-            demos = load_demos(args, env_id, agent.config["state_dim"], device) if args.bc_demos else None
-            if resumed is None and demos is not None and args.bc_steps > 0:
-                bc = behaviour_clone(agent, args, demos)
-                tqdm.write(f"behaviour cloning on {bc['transitions']} transitions: action MSE {bc['bc_loss']:.4f}")
-                for key, value in bc.items():
-                    writer.add_scalar(f"bc/{key}", value, 0)
-                record_evaluation(0, env_id, evaluator.run(agent, args.num_eval_episodes, told=told())[0])  # the clone
             buffers = {
                 k: torch.zeros((args.num_steps,) + v.shape, dtype=v.dtype, device=device) for k, v in next_obs.items()
             }
@@ -1053,8 +1050,17 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(4)
             )
         agent.hold(held_action_dims(env_id, envs.action_dim))
-        if phase > 0 and progress["global_step"] == progress["phase_start_step"]:  # the stage's start (or its resume)
-            release(agent, stages[phase - 1], env_id, args.released_log_std)
+        demos = load_demos(args, env_id, agent.config["state_dim"], device) if args.bc_demos else None  # this stage's
+        if progress["global_step"] == progress["phase_start_step"]:  # the stage's start (or a resume from it)
+            if demos is not None and args.bc_steps > 0:  # the clone fits every dim, those the stage before held too
+                bc = behaviour_clone(agent, args, demos)
+                tqdm.write(f"behaviour cloning on {bc['transitions']} transitions: action MSE {bc['bc_loss']:.4f}")
+                for key, value in bc.items():
+                    writer.add_scalar(f"bc/{key}", value, progress["global_step"])
+                clone = evaluator.run(agent, args.num_eval_episodes, told=told())[0]
+                record_evaluation(progress["global_step"], env_id, clone)  # the clone, before PPO moves it
+            elif phase > 0:
+                release(agent, stages[phase - 1], env_id, args.released_log_std)
         episode_return = torch.zeros(args.num_envs, device=device)
         episode_length = torch.zeros(args.num_envs, device=device)
         switch = False
@@ -1148,7 +1154,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                         v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
                     entropy_loss = entropy.mean()
                     loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
-                    if bc_coef > 0:
+                    if bc_coef > 0 and demos is not None:
                         demo_loss = bc_loss(agent, *demos.sample(minibatch_size)[:2])
                         loss = loss + bc_coef * demo_loss
                     optimizer.zero_grad()

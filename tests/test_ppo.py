@@ -381,6 +381,29 @@ def test_a_warm_started_run_trains_on(surgeon_set, tmp_path):
     assert float(unfrozen.agent.state_norm.count) == pytest.approx(len(demos) + 32, abs=1e-3)
 
 
+def test_the_curriculum_clones_each_stages_own_demonstrations_at_its_start(surgeon_set, tmp_path):
+    """A high-poly set: low poly trains from scratch (nothing to clone, no cloning term, its state statistics
+    learned), and the policy is cloned on the set at the switch, from the low-poly weights, then trained on."""
+    args = tiny(
+        tmp_path,
+        curriculum=True,
+        curriculum_threshold=0.0,
+        bc_demos=(str(surgeon_set),),
+        bc_steps=20,
+        bc_coef=0.5,
+        reward_mode="normalized_technique_dense",
+        total_timesteps=96,
+    )
+    result = ppo.train(args)
+    assert [(e["step"], e["env_id"]) for e in result.evaluations] == [(32, LOW), (32, HIGH), (64, HIGH), (96, HIGH)]
+    switch = ppo.load_checkpoint(result.run_dir / "ckpt_32.pt")  # saved as the curriculum moved on: low poly's policy
+    assert not switch["progress"]["frozen_norm"]
+    assert switch["agent"]["actor_logstd"][0, :3].tolist() == pytest.approx([args.init_log_std] * 3, abs=0.05)
+    # the clone set every dim's log-std, the rotation that low poly held too; PPO's updates since moved it little
+    assert result.agent.actor_logstd[0].tolist() == pytest.approx([args.bc_log_std] * 6, abs=0.05)
+    assert_finite_losses(result)
+
+
 def test_the_cloning_term_keeps_ppo_near_the_demonstrations(surgeon_set, tmp_path):
     # Same seed, same warm start, same rollouts' worth of updates; with the DAPG term the mean action stays nearer
     # the surgeon's than without it, and the term's weight decays as asked.
@@ -495,6 +518,10 @@ def test_a_chosen_target_is_valued_by_the_returns_of_its_episodes():
         (
             dict(env_id=HIGH, demo_starts=(str(REPO / "demos" / "right_2-low_poly.h5"),)),
             "right_2-low_poly.h5: recorded in stage 'low_poly'; this run trains \\['high_poly'\\]",
+        ),
+        (
+            dict(env_id=HIGH, bc_demos=(str(REPO / "demos" / "right_2-low_poly.h5"),)),
+            "--bc-demos .*right_2-low_poly.h5: recorded in stage 'low_poly'; this run trains \\['high_poly'\\]",
         ),
         (dict(choose_target=True), "--choose-target needs --observe-target"),
         (dict(observe_target=True, target_explore=1.5), "--target-explore 1.5 is not accepted: give a share in"),

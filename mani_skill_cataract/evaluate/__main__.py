@@ -153,9 +153,9 @@ def write_report(results: dict, curves: dict, stage: str, out: Path) -> list[Pat
 
 
 def main(
-    runs: tyro.conf.Positional[list[Path]] = (),
+    runs: tyro.conf.Positional[tuple[Path, ...]] = (),
     episodes: int = 5,
-    surgeons: list[str] = tuple(SECTOR_NAMES),
+    surgeons: tuple[str, ...] = tuple(SECTOR_NAMES),
     out: Path = Path("runs/eval"),
     baselines: Path = REPO_BASELINES,
     from_episodes: Path | None = None,
