@@ -17,8 +17,8 @@ fine-tuning and resuming; ``train(args, reward_model)`` learns from a learned re
 Autoreset: gymnasium 1.x vector envs default to next-step autoreset (the step after an episode's end returns the
 reset observation with a zero reward and ignores the action), while ManiSkill's ``ManiSkillVectorEnv`` (a GPU's
 batch, or one env on the CPU) always resets in the same step and hands over the final observation. The CPU workers'
-vector env is asked for same-step autoreset too, so both give the learner one convention: every stored transition is real, and a time-limit
-truncation bootstraps from the final observation's value (:func:`compute_gae`).
+vector env is asked for same-step autoreset too, so both give the learner one convention: every stored transition
+is real, and a time-limit truncation bootstraps from the final observation's value (:func:`compute_gae`).
 """
 
 from __future__ import annotations

@@ -22,10 +22,7 @@ episodes per target sector, success counted at the first terminal event. Setting
   (``--curriculum``), technique reward;
 - ``high_poly_starts``, ``curriculum_starts``: ``high_poly_technique`` and ``curriculum`` with half the high-poly
   training episodes started from the teacher's recorded states (``--demo-starts``), no cloning: whether the
-  low-poly stage helps once high poly shows the whole incision;
-- ``curriculum_teacher_starts``: the curriculum with ``high_poly_teacher_starts``'s recipe in each stage, on the
-  teacher's set of that stage (cloned at the stage's start, the cloning term, half the episodes from its states):
-  whether the low-poly stage helps the recipe that learns high poly.
+  low-poly stage helps once high poly shows the whole incision.
 
 ``--obs-modes rgb`` runs the pixel variant (at ``--sensor-size``). Writes ``learning.csv`` (one row per evaluation:
 setting, obs mode, seed, env id, env steps, wall seconds, success, fail and timeout rates) and ``learning.png``
@@ -58,13 +55,13 @@ from mani_skill_cataract.demos.files import atomic_path  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 PAPER, TECHNIQUE = "normalized_dense", "normalized_technique_dense"
 BC_SET = "temporal_right_handed-high_poly"  # the bundled set cloned by high_poly_bc
-TEACHER_SET, TEACHER_LOW_SET = "teacher-high_poly", "teacher-low_poly"
+TEACHER_SET = "teacher-high_poly"
 TEACHER_STARTS = (str(REPO / "demos" / f"{TEACHER_SET}.h5"),)  # --demo-starts: its recorded states
 # baselines/study.py's pre-training recipe (its FINE_TUNE_LR and cloning), on the teacher's set, without its starts
 TEACHER = dict(
     env_id="CataractIncisionHighPoly-v1",
     reward_mode=TECHNIQUE,
-    bc=(TEACHER_SET,),
+    bc=TEACHER_SET,
     observe_target=True,
     bc_steps=12_000,
     bc_learning_rate=1e-3,
@@ -77,20 +74,13 @@ SETTINGS = {
     "low_poly_technique": dict(env_id="CataractIncisionLowPoly-v1", reward_mode=TECHNIQUE),
     "high_poly": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=PAPER),
     "high_poly_technique": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE),
-    "high_poly_bc": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE, bc=(BC_SET,)),
+    "high_poly_bc": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE, bc=BC_SET),
     "high_poly_teacher": TEACHER,
     "high_poly_teacher_starts": dict(TEACHER, demo_starts=TEACHER_STARTS),
     "curriculum": dict(curriculum=True, curriculum_steps=100_000, reward_mode=TECHNIQUE),
     "high_poly_starts": dict(env_id="CataractIncisionHighPoly-v1", reward_mode=TECHNIQUE, demo_starts=TEACHER_STARTS),
     "curriculum_starts": dict(
         curriculum=True, curriculum_steps=100_000, reward_mode=TECHNIQUE, demo_starts=TEACHER_STARTS
-    ),
-    "curriculum_teacher_starts": dict(
-        {k: v for k, v in TEACHER.items() if k != "env_id"},
-        curriculum=True,
-        curriculum_steps=100_000,
-        bc=(TEACHER_LOW_SET, TEACHER_SET),
-        demo_starts=(str(REPO / "demos" / f"{TEACHER_LOW_SET}.h5"),) + TEACHER_STARTS,
     ),
 }
 
@@ -157,7 +147,8 @@ def run(setting: str, obs_mode: str, seed: int, a: argparse.Namespace) -> list[d
         save_model=a.save_model,
         **{k: v for k, v in SETTINGS[setting].items() if k != "bc"},
     )
-    args.bc_demos = tuple(bc_demos(a.out, name, args.observe_target) for name in SETTINGS[setting].get("bc", ()))
+    if SETTINGS[setting].get("bc"):
+        args.bc_demos = (bc_demos(a.out, SETTINGS[setting]["bc"], args.observe_target),)
     before = cpu_times()
     result = ppo.train(args)
     steal = steal_share(before, cpu_times())
