@@ -225,7 +225,7 @@ def main() -> None:
     parser.add_argument("--eval-freq", type=int, default=8192, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=2, help="evaluation episodes per target sector")
     parser.add_argument("--final-episodes", type=int, default=5, help="final evaluation episodes per sector")
-    parser.add_argument("--workers", type=int, default=2, help="CPU worker processes")
+    parser.add_argument("--workers", type=int, default=2, help="CPU worker processes (1: one env in this process)")
     parser.add_argument("--sensor-size", type=int, default=64, help="camera size of the pixel runs")
     parser.add_argument("--target", type=float, default=0.95, help="success rate whose first time is reported")
     parser.add_argument("--out", type=Path, default=Path("runs/learning"))
