@@ -174,7 +174,7 @@ class Args:
     their actions), which keeps the policy near the demonstrations while PPO improves on them, as DAPG
     (Rajeswaran et al. 2018) does; 0: the demonstrations only warm-start"""
     bc_coef_decay: float = 1.0
-    """the cloning term's weight is multiplied by this after every PPO iteration (DAPG decays it)"""
+    """the cloning term's weight is multiplied by this after every PPO iteration of its stage (DAPG decays it)"""
     demo_starts: tuple[str, ...] = ()
     """start --demo-start-fraction of the training episodes from states drawn along these demonstration sets'
     successful episodes (recorded sets with env states, e.g. demos/right_2-high_poly.h5; reference state
@@ -183,8 +183,9 @@ class Args:
     demo_start_fraction: float = 0.5
     """share of the training episodes that start from a demonstration state with --demo-starts"""
     freeze_state_norm: bool | None = None
-    """keep the state statistics the policy starts with; default: kept after a warm start (--bc-demos) or from a
-    --checkpoint, whose policy was fitted to them, updated from every rollout otherwise"""
+    """keep the state statistics the policy starts with; default: kept from a warm start on (--bc-demos; with
+    --curriculum from the first stage that clones) and from a --checkpoint, whose policy was fitted to them, updated
+    from every rollout otherwise"""
     checkpoint: str | None = None
     """fine-tune from the policy of this checkpoint (weights and observation statistics; a fresh optimizer)"""
     resume: str | None = None
@@ -966,6 +967,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
     resumed = load_checkpoint(args.resume, device) if args.resume else None
     if resumed is not None:
         progress = dict(resumed["progress"])
+        progress.setdefault("cloned_phase", progress["phase"])  # saved before the key: resumes never cloned
         run_dir = Path(args.resume).parent
         if progress["phase"] >= len(stages):
             raise ValueError(f"{args.resume} is in curriculum stage {progress['phase']}: resume it with --curriculum")
@@ -980,12 +982,9 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             phase_start_step=0,
             next_eval_step=args.eval_freq,
             optimizer_steps=0,
-            # decided once per run, so that a resumed run (no --checkpoint then) keeps it
-            frozen_norm=(
-                args.freeze_state_norm
-                if args.freeze_state_norm is not None
-                else bool(stage_sets(args.bc_demos, stages[0]) or args.checkpoint)
-            ),
+            # saved with the run, so that a resumed run (no --checkpoint then) keeps it; a clone sets it
+            frozen_norm=args.freeze_state_norm if args.freeze_state_norm is not None else bool(args.checkpoint),
+            cloned_phase=-1,  # the last stage that cloned --bc-demos: a resume never clones it again
         )
         run_dir = Path(args.run_dir) if args.run_dir is not None else Path(args.runs_dir) / run_name
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -1042,6 +1041,11 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 check_policy_fits(ckpt["agent_config"], agent, args.checkpoint)
                 agent.load_state_dict(ckpt["agent"])
                 release(agent, trained_env_id(ckpt), env_id, args.released_log_std)
+            # every stage's sets read and checked now, not first at the curriculum's switch
+            stage_demos = {
+                e: load_demos(args, e, agent.config["state_dim"], device) if args.bc_demos else None
+                for e in stages[phase:]
+            }
             buffers = {
                 k: torch.zeros((args.num_steps,) + v.shape, dtype=v.dtype, device=device) for k, v in next_obs.items()
             }
@@ -1050,16 +1054,19 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(4)
             )
         agent.hold(held_action_dims(env_id, envs.action_dim))
-        demos = load_demos(args, env_id, agent.config["state_dim"], device) if args.bc_demos else None  # this stage's
-        if progress["global_step"] == progress["phase_start_step"]:  # the stage's start (or a resume from it)
+        demos = stage_demos[env_id]  # this stage's, or None
+        if progress["cloned_phase"] < phase:  # not cloned in this stage yet (a resume after its clone skips both)
             if demos is not None and args.bc_steps > 0:  # the clone fits every dim, those the stage before held too
                 bc = behaviour_clone(agent, args, demos)
+                progress["cloned_phase"] = phase
+                if args.freeze_state_norm is None:
+                    progress["frozen_norm"] = True  # the clone was fitted to the demonstrations' statistics
                 tqdm.write(f"behaviour cloning on {bc['transitions']} transitions: action MSE {bc['bc_loss']:.4f}")
                 for key, value in bc.items():
                     writer.add_scalar(f"bc/{key}", value, progress["global_step"])
                 clone = evaluator.run(agent, args.num_eval_episodes, told=told())[0]
                 record_evaluation(progress["global_step"], env_id, clone)  # the clone, before PPO moves it
-            elif phase > 0:
+            elif phase > 0 and progress["global_step"] == progress["phase_start_step"]:
                 release(agent, stages[phase - 1], env_id, args.released_log_std)
         episode_return = torch.zeros(args.num_envs, device=device)
         episode_length = torch.zeros(args.num_envs, device=device)
@@ -1127,7 +1134,8 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
             b_actions, b_logprobs = actions.reshape(batch_size, -1), logprobs.reshape(-1)
             b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
             clipfracs = []
-            bc_coef = args.bc_coef * args.bc_coef_decay ** (progress["global_step"] // batch_size - 1)
+            iteration = (progress["global_step"] - progress["phase_start_step"]) // batch_size - 1  # of the stage
+            bc_coef = args.bc_coef * args.bc_coef_decay**iteration
             demo_loss = torch.zeros(())
             for _ in range(args.update_epochs):
                 order = torch.randperm(batch_size, device=device)

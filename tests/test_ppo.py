@@ -382,8 +382,10 @@ def test_a_warm_started_run_trains_on(surgeon_set, tmp_path):
 
 
 def test_the_curriculum_clones_each_stages_own_demonstrations_at_its_start(surgeon_set, tmp_path):
-    """A high-poly set: low poly trains from scratch (nothing to clone, no cloning term, its state statistics
-    learned), and the policy is cloned on the set at the switch, from the low-poly weights, then trained on."""
+    """A high-poly set: low poly trains from scratch (no clone, no cloning term, its state statistics learned from its
+    rollouts); at the switch the policy is cloned on the set from the low-poly weights, its statistics are kept from
+    then on, and the cloning term starts at its full weight. A resume after the clone does not clone again; one from
+    the checkpoint saved as the stage moved on does, as the run did."""
     args = tiny(
         tmp_path,
         curriculum=True,
@@ -391,17 +393,35 @@ def test_the_curriculum_clones_each_stages_own_demonstrations_at_its_start(surge
         bc_demos=(str(surgeon_set),),
         bc_steps=20,
         bc_coef=0.5,
+        bc_coef_decay=0.5,
         reward_mode="normalized_technique_dense",
         total_timesteps=96,
     )
     result = ppo.train(args)
     assert [(e["step"], e["env_id"]) for e in result.evaluations] == [(32, LOW), (32, HIGH), (64, HIGH), (96, HIGH)]
+    assert [(row["step"], row["bc_coef"]) for row in result.losses] == [(32, 0.5), (64, 0.5), (96, 0.25)]
+    assert result.losses[0]["bc_loss"] == 0 and all(row["bc_loss"] > 0 for row in result.losses[1:])
     switch = ppo.load_checkpoint(result.run_dir / "ckpt_32.pt")  # saved as the curriculum moved on: low poly's policy
-    assert not switch["progress"]["frozen_norm"]
+    final = ppo.load_checkpoint(result.run_dir / "final.pt")
+    assert not switch["progress"]["frozen_norm"] and final["progress"]["frozen_norm"]
+    demos = DemoTransitions(surgeon_set, "state", "pd_ee_delta_pose")
+    count = float(switch["agent"]["state_norm.count"])
+    assert count > 1 and float(result.agent.state_norm.count) == pytest.approx(count + len(demos), abs=1e-3)
     assert switch["agent"]["actor_logstd"][0, :3].tolist() == pytest.approx([args.init_log_std] * 3, abs=0.05)
     # the clone set every dim's log-std, the rotation that low poly held too; PPO's updates since moved it little
     assert result.agent.actor_logstd[0].tolist() == pytest.approx([args.bc_log_std] * 6, abs=0.05)
     assert_finite_losses(result)
+
+    after = ppo.train(dataclasses.replace(args, resume=str(result.run_dir / "final.pt"), total_timesteps=128))
+    assert [(e["step"], e["env_id"]) for e in after.evaluations] == [(128, HIGH)]  # no second clone
+    assert float(after.agent.state_norm.count) == pytest.approx(count + len(demos), abs=1e-3)
+    again = ppo.train(dataclasses.replace(args, resume=str(result.run_dir / "ckpt_32.pt")))
+    assert [(e["step"], e["env_id"]) for e in again.evaluations] == [(32, HIGH), (64, HIGH), (96, HIGH)]
+    # a run whose budget ends at the switch clones, trains no further and saves that: its resume goes on from the clone
+    edge = ppo.train(dataclasses.replace(args, total_timesteps=32, runs_dir=str(tmp_path / "edge")))
+    assert [(e["step"], e["env_id"]) for e in edge.evaluations] == [(32, LOW), (32, HIGH)]
+    edge_on = ppo.train(dataclasses.replace(args, resume=str(edge.run_dir / "final.pt"), total_timesteps=64))
+    assert [(e["step"], e["env_id"]) for e in edge_on.evaluations] == [(64, HIGH)]
 
 
 def test_the_cloning_term_keeps_ppo_near_the_demonstrations(surgeon_set, tmp_path):
