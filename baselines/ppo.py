@@ -496,8 +496,6 @@ class Demos:
 def load_demos(args: Args, env_id: str, state_dim: int, device: torch.device) -> Demos | None:
     """The ``args.bc_demos`` sets recorded in ``env_id``'s stage (None if there are none), checked against the run:
     state observations of ``state_dim`` numbers, rewards in ``--reward-mode``."""
-    if args.obs_mode != "state":
-        raise ValueError(f"--bc-demos needs --obs-mode state (got {args.obs_mode!r}): the sets hold state observations")
     paths = stage_sets(args.bc_demos, env_id)
     if not paths:
         return None
@@ -923,6 +921,8 @@ def check_args(args: Args) -> None:
         )
     if args.bc_coef < 0 or not 0 < args.bc_coef_decay <= 1:
         raise ValueError(f"--bc-coef {args.bc_coef} / --bc-coef-decay {args.bc_coef_decay}: give >= 0 / in (0, 1]")
+    if args.bc_demos and args.obs_mode != "state":
+        raise ValueError(f"--bc-demos needs --obs-mode state (got {args.obs_mode!r}): the sets hold state observations")
     if args.bc_coef > 0 and not args.bc_demos:
         raise ValueError(f"--bc-coef {args.bc_coef} needs demonstrations to clone: give --bc-demos")
     if args.curriculum and args.control_mode is not None:
@@ -1042,10 +1042,7 @@ def train(args: Args, reward_model: RewardModel | None = None) -> RunResult:
                 agent.load_state_dict(ckpt["agent"])
                 release(agent, trained_env_id(ckpt), env_id, args.released_log_std)
             # every stage's sets read and checked now, not first at the curriculum's switch
-            stage_demos = {
-                e: load_demos(args, e, agent.config["state_dim"], device) if args.bc_demos else None
-                for e in stages[phase:]
-            }
+            stage_demos = {e: load_demos(args, e, agent.config["state_dim"], device) for e in stages[phase:]}
             buffers = {
                 k: torch.zeros((args.num_steps,) + v.shape, dtype=v.dtype, device=device) for k, v in next_obs.items()
             }

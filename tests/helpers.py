@@ -34,3 +34,21 @@ def load_baseline(name: str):
     sys.modules[name] = module  # dataclasses resolve the module's annotations through sys.modules
     spec.loader.exec_module(module)
     return module
+
+
+def assert_finite_losses(result) -> None:
+    """Every PPO iteration of a run (baselines/ppo.py's ``RunResult``) logged finite losses."""
+    assert result.losses
+    for row in result.losses:
+        for key in ("policy_loss", "value_loss", "entropy", "approx_kl"):
+            assert math.isfinite(row[key]), (key, row)
+
+
+def assert_round_trip(result) -> None:
+    """The saved policy loads back with the very weights and statistics the run ended with (on any device)."""
+    loaded = load_baseline("ppo").load_agent(result.run_dir / "final.pt")
+    trained = result.agent.state_dict()
+    assert loaded.state_dict().keys() == trained.keys()
+    for key, value in loaded.state_dict().items():
+        assert torch.equal(value, trained[key].cpu()), key
+    assert float(loaded.state_norm.count) > 1  # the state statistics were updated and saved

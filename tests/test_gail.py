@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from helpers import load_baseline
+from helpers import assert_finite_losses, load_baseline
 
 from mani_skill_cataract.demos.files import DemoSetError
 
@@ -89,7 +89,7 @@ def test_a_short_adaptation_trains_saves_and_resumes(surgeon_set, tmp_path):
 
     result = gail.main(argv(64))
     assert result.global_step == 64 and result.env_id == "CataractIncisionHighPoly-v1"
-    assert all(math.isfinite(row["policy_loss"]) for row in result.losses)
+    assert_finite_losses(result)
     saved = ppo.load_checkpoint(result.run_dir / "final.pt")
     assert set(saved["reward_model"]) == {"disc", "optimizer"}  # the discriminator is saved with the policy
     resumed = gail.main(argv(96) + ["--resume", str(result.run_dir / "ckpt_64.pt")])

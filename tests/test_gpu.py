@@ -3,13 +3,12 @@ images and throughput)."""
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import gymnasium as gym
 import pytest
 import torch
-from helpers import load_baseline
+from helpers import assert_finite_losses, assert_round_trip, load_baseline
 
 import mani_skill_cataract  # noqa: F401
 from mani_skill_cataract.anatomy import EyeParams, build_geometry, tissue_at
@@ -85,12 +84,9 @@ def test_tissue_labels_agree_between_cpu_and_cuda():
 def assert_trained_on_the_gpu(result, steps: int) -> None:
     assert result.global_step == steps
     assert next(result.agent.parameters()).device.type == "cuda"
-    for row in result.losses:
-        assert all(math.isfinite(row[k]) for k in ("policy_loss", "value_loss", "entropy", "approx_kl")), row
+    assert_finite_losses(result)
     assert result.final["episodes"] == 6  # one per sector, from 4 evaluation sub-scenes
-    loaded = ppo.load_agent(result.run_dir / "final.pt")
-    trained = result.agent.state_dict()
-    assert all(torch.equal(v.cpu(), trained[k].cpu()) for k, v in loaded.state_dict().items())
+    assert_round_trip(result)
 
 
 def test_ppo_trains_on_the_batched_gpu_env_with_demonstration_starts(tmp_path):

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import load_baseline
+from helpers import assert_finite_losses, assert_round_trip, load_baseline
 
 from mani_skill_cataract.demos.dataset import DemoTransitions
 from mani_skill_cataract.demos.files import DemoSetError
@@ -47,23 +47,6 @@ def adam_step(optimizer: torch.optim.Optimizer) -> int:
     steps = {int(state["step"]) for state in optimizer.state.values()}
     assert len(steps) == 1
     return steps.pop()
-
-
-def assert_finite_losses(result) -> None:
-    assert result.losses
-    for row in result.losses:
-        for key in ("policy_loss", "value_loss", "entropy", "approx_kl"):
-            assert math.isfinite(row[key]), (key, row)
-
-
-def assert_round_trip(result) -> None:
-    """The saved policy loads back with the very weights and statistics the run ended with."""
-    loaded = ppo.load_agent(result.run_dir / "final.pt")
-    trained = result.agent.state_dict()
-    assert loaded.state_dict().keys() == trained.keys()
-    for key, value in loaded.state_dict().items():
-        assert torch.equal(value, trained[key]), key
-    assert float(loaded.state_norm.count) > 1  # the state statistics were updated and saved
 
 
 def assert_first_event_rates(summary: dict, episodes: int) -> None:
@@ -187,7 +170,7 @@ def test_the_batched_env_and_the_cpu_workers_run_the_same_episodes():
     assert torch.equal(batched[0][1], workers[0][1])
     for step, (one, two) in enumerate(zip(batched[1:], workers[1:]), start=1):
         assert torch.equal(one[0], two[0]), step
-        assert one[1:4] == two[1:4] == (pytest.approx(two[1]), False, step == 3), step
+        assert one[1:4] == two[1:4] and one[2:4] == (False, step == 3), step
         assert (one[4] is None, two[4] is None) == (step != 3, step != 3), step
     (final_obs, info), (final_obs_workers, info_workers) = batched[3][4], workers[3][4]
     assert torch.equal(final_obs, final_obs_workers) and not torch.equal(final_obs, batched[3][0])  # not the reset obs
@@ -467,8 +450,6 @@ def test_warm_starts_that_do_not_fit_are_refused(surgeon_set, tmp_path):
         ppo.load_demos(args, HIGH, 7, cpu)
     with pytest.raises(DemoSetError, match="its observations are 'none', not obs_mode='state'"):  # as recorded
         ppo.load_demos(ppo.Args(bc_demos=(str(REPO / "demos" / "right_2-high_poly.h5"),)), HIGH, 7, cpu)
-    with pytest.raises(ValueError, match="--bc-demos needs --obs-mode state"):
-        ppo.load_demos(ppo.Args(bc_demos=("x.h5",), obs_mode="rgb"), HIGH, 7, cpu)
 
 
 def test_demonstration_starts_train_and_are_counted_apart(tmp_path):
@@ -533,6 +514,7 @@ def test_a_chosen_target_is_valued_by_the_returns_of_its_episodes():
         (dict(max_train_minutes=0.0), "--max-train-minutes 0.0 must be positive"),
         (dict(num_minibatches=3), "--num-minibatches 3 must divide"),
         (dict(bc_coef=0.5), "--bc-coef 0.5 needs demonstrations to clone: give --bc-demos"),
+        (dict(bc_demos=("x.h5",), obs_mode="rgb"), "--bc-demos needs --obs-mode state \\(got 'rgb'\\)"),
         (dict(bc_coef=-1.0), "--bc-coef -1.0 / --bc-coef-decay 1.0: give >= 0 / in"),
         (dict(demo_start_fraction=0.0), "fraction=0.0 is not accepted; give a number in"),
         (
